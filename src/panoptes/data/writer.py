@@ -1,0 +1,300 @@
+"""The one shard writer: atomic episodes plus a manifest.
+
+Every producer (simulator, teleoperation, tests) writes through ``ShardWriter``. Each episode becomes
+its own webdataset tar shard, streamed to a temporary file and renamed into place only when the
+episode is committed, so a crash or Ctrl-C never leaves a half episode behind and never touches the
+episodes already written. The manifest is rewritten atomically after every commit; should it be lost
+or lag behind, it is rebuilt from the per-episode sidecar files on the next open.
+"""
+
+from __future__ import annotations
+
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
+from panoptes.robot.description import RobotDescription
+
+MANIFEST = "manifest.json"
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a file so readers see the old content or the new, never a mix."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    import cv2
+
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"images must be uint8 (H, W, 3) RGB, got {rgb.dtype} {rgb.shape}")
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError(f"OpenCV failed to JPEG-encode an image of shape {rgb.shape}")
+    return buf.tobytes()
+
+
+@dataclass(kw_only=True)
+class EpisodeEntry:
+    id: str
+    shard: str
+    length: int
+    split: str
+    joints_min: list[float]
+    joints_max: list[float]
+    action_min: list[float]
+    action_max: list[float]
+    info: dict[str, Any] = field(default_factory=dict)  # producer's notes: task seed, expert score...
+
+
+class EpisodeRecorder:
+    """Streams one episode's steps to a temporary shard; ``commit()`` makes it permanent.
+
+    Used as a context manager: leaving the block normally commits, an exception discards (or saves,
+    with ``on_error="save"``), so what is on disk is always whole episodes.
+    """
+
+    def __init__(self, writer: ShardWriter, episode_id: str, on_error: str = "discard") -> None:
+        import webdataset as wds
+
+        if on_error not in ("discard", "save"):
+            raise ValueError(f"on_error must be 'discard' or 'save', got {on_error!r}")
+        self.writer = writer
+        self.episode_id = episode_id
+        self.on_error = on_error
+        self.final = writer.root / f"{episode_id}.tar"
+        if self.final.exists():
+            raise FileExistsError(f"episode {episode_id!r} already exists at {self.final}; choose a new id")
+        fd, tmp = tempfile.mkstemp(dir=writer.root, prefix=f".{episode_id}.", suffix=".tar.tmp")
+        self._tmp = Path(tmp)
+        self._file = os.fdopen(fd, "wb")
+        self._tar = wds.TarWriter(self._file)
+        self._joints: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self.closed = False
+
+    def __len__(self) -> int:
+        return len(self._joints)
+
+    def add(self, step: StepRecord) -> None:
+        if self.closed:
+            raise RuntimeError(f"episode {self.episode_id} is already committed or discarded")
+        w = self.writer
+        if step.episode_id != self.episode_id or step.index != len(self._joints):
+            raise ValueError(
+                f"expected step {self.episode_id}/{len(self._joints)}, got {step.episode_id}/{step.index}"
+            )
+        names = [f.camera for f in step.frames]
+        if names != list(w.cameras):
+            raise ValueError(f"step frames must be the writer's cameras in order {list(w.cameras)}, got {names}")
+        if step.joints.shape != (w.n_joints,):
+            raise ValueError(f"joints must have shape ({w.n_joints},), got {step.joints.shape}")
+        sample: dict[str, Any] = {"__key__": sample_key(step.episode_id, step.index)}
+        for frame in step.frames:
+            sample[image_field(frame.camera)] = encode_jpeg(frame.image, w.jpeg_quality)
+        meta = {
+            "episode": step.episode_id,
+            "index": step.index,
+            "timestamp": float(step.timestamp),
+            "joints": [float(x) for x in step.joints],
+            "action": [float(x) for x in step.action],
+            "cam_timestamp": [float(f.timestamp) for f in step.frames],
+            "cam_valid": [bool(f.valid) for f in step.frames],
+        }
+        sample[META_FIELD] = json.dumps(meta).encode()
+        self._tar.write(sample)
+        self._joints.append(np.asarray(step.joints, dtype=np.float64))
+        self._actions.append(np.asarray(step.action, dtype=np.float64))
+
+    def commit(self, info: dict[str, Any] | None = None) -> EpisodeEntry | None:
+        """Make the episode permanent. An empty episode is discarded and returns None."""
+        if self.closed:
+            raise RuntimeError(f"episode {self.episode_id} is already committed or discarded")
+        if not self._joints:
+            self.discard()
+            return None
+        self._tar.close()  # closes the file too
+        self.closed = True
+        j, a = np.stack(self._joints), np.stack(self._actions)
+        entry = EpisodeEntry(
+            id=self.episode_id,
+            shard=self.final.name,
+            length=len(j),
+            split=self.writer.split_for(self.writer.n_episodes),
+            joints_min=j.min(0).tolist(),
+            joints_max=j.max(0).tolist(),
+            action_min=a.min(0).tolist(),
+            action_max=a.max(0).tolist(),
+            info=dict(info or {}),
+        )
+        sidecar = {"entry": entry.__dict__, "joints": j.tolist()}
+        atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
+        os.replace(self._tmp, self.final)  # the commit point
+        self.writer._committed(entry)
+        return entry
+
+    def discard(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._tar.close()
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> EpisodeRecorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.closed:
+            return
+        if exc_type is None or self.on_error == "save":
+            self.commit()
+        else:
+            self.discard()
+
+
+class ShardWriter:
+    """Writes a dataset folder: one tar shard per episode, sidecars, and ``manifest.json``.
+
+    Re-opening an existing folder appends to it; it must have been written for the same robot
+    and cameras.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        robot: RobotDescription,
+        cameras: Sequence[str] | None = None,
+        obs_hz: float = 10.0,
+        control_hz: float = 30.0,
+        source: str = "unknown",
+        task: str | None = None,
+        jpeg_quality: int = 90,
+        val_every: int = 10,
+    ) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.robot = robot
+        self.cameras = list(cameras) if cameras is not None else robot.camera_names
+        for c in self.cameras:
+            robot.camera(c)
+        self.n_joints = robot.n_joints
+        self.jpeg_quality = int(jpeg_quality)
+        if val_every < 2:
+            raise ValueError(f"val_every must be >= 2 (every n-th episode is held out), got {val_every}")
+        self.val_every = val_every
+        self.header = {
+            "schema_version": SCHEMA_VERSION,
+            "robot": robot.name,
+            "description_id": robot.description_id,
+            "joint_names": robot.joint_names,
+            "cameras": self.cameras,
+            "obs_hz": float(obs_hz),
+            "control_hz": float(control_hz),
+            "source": source,
+            "task": task,
+            "val_every": val_every,
+        }
+        for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode
+            stale.unlink()
+        self.entries: list[EpisodeEntry] = self._recover()
+        self._write_manifest()
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.entries)
+
+    def split_for(self, episode_number: int) -> str:
+        return "val" if episode_number % self.val_every == self.val_every - 1 else "train"
+
+    def episode(self, episode_id: str | None = None, on_error: str = "discard") -> EpisodeRecorder:
+        if episode_id is None:
+            episode_id = self.next_episode_id()
+        return EpisodeRecorder(self, episode_id, on_error=on_error)
+
+    def next_episode_id(self) -> str:
+        taken = {e.id for e in self.entries}
+        n = len(self.entries)
+        while f"ep{n:06d}" in taken:
+            n += 1
+        return f"ep{n:06d}"
+
+    def _recover(self) -> list[EpisodeEntry]:
+        path = self.root / MANIFEST
+        entries: dict[str, EpisodeEntry] = {}
+        if path.exists():
+            old = json.loads(path.read_text())
+            for key in ("description_id", "cameras"):
+                if old.get(key) != self.header[key]:
+                    raise ValueError(
+                        f"{path} was written with {key}={old.get(key)!r}, not {self.header[key]!r}; "
+                        "write to a new folder or use the same robot and cameras"
+                    )
+        # Sidecars are the ground truth: an episode exists when its shard and sidecar both do.
+        for sidecar in sorted(self.root.glob("*.json")):
+            if sidecar.name == MANIFEST:
+                continue
+            entry = EpisodeEntry(**json.loads(sidecar.read_text())["entry"])
+            if (self.root / entry.shard).exists():
+                entries[entry.id] = entry
+        return sorted(entries.values(), key=lambda e: e.id)
+
+    def _committed(self, entry: EpisodeEntry) -> None:
+        self.entries.append(entry)
+        self._write_manifest()
+
+    def _write_manifest(self) -> None:
+        atomic_write_text(self.root / MANIFEST, json.dumps(build_manifest(self.header, self.entries), indent=1))
+
+
+def build_manifest(header: dict[str, Any], entries: list[EpisodeEntry]) -> dict[str, Any]:
+    stats: dict[str, Any] = {}
+    if entries:
+        for name in ("joints", "action"):
+            stats[name] = {
+                "min": np.min([getattr(e, f"{name}_min") for e in entries], axis=0).tolist(),
+                "max": np.max([getattr(e, f"{name}_max") for e in entries], axis=0).tolist(),
+            }
+    return {
+        **header,
+        "n_episodes": len(entries),
+        "n_steps": sum(e.length for e in entries),
+        "splits": {s: [e.id for e in entries if e.split == s] for s in ("train", "val")},
+        "stats": stats,
+        "episodes": [e.__dict__ for e in entries],
+    }
+
+
+def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no {MANIFEST} in {root}; it is not a panoptes dataset (write one with `panoptes sim collect` "
+            "or `panoptes teleop record`)"
+        )
+    manifest = json.loads(path.read_text())
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"{path}: schema_version {manifest.get('schema_version')!r}, this panoptes reads {SCHEMA_VERSION}")
+    return manifest
+
+
