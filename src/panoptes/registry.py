@@ -9,6 +9,7 @@ free of side effects.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+import importlib
 from importlib import metadata
 from typing import Generic, TypeVar
 
@@ -27,9 +28,10 @@ class RegistryError(KeyError):
 class Registry(Generic[T]):
     """A named catalogue: ``register(name)(obj)``, ``get(name)``, ``names()``."""
 
-    def __init__(self, name: str, kind: str) -> None:
+    def __init__(self, name: str, kind: str, builtins: tuple[str, ...] = ()) -> None:
         self.name = name
         self.kind = kind
+        self._builtins = builtins  # modules that register the built-in entries, imported lazily
         self._entries: dict[str, T] = {}
         self._plugins_loaded = False
 
@@ -81,6 +83,8 @@ class Registry(Generic[T]):
         if self._plugins_loaded:
             return
         self._plugins_loaded = True
+        for module in self._builtins:
+            importlib.import_module(module)
         for ep in metadata.entry_points(group=self.entry_point_group):
             if ep.name in self._entries:
                 continue  # already imported through another path
@@ -88,10 +92,3 @@ class Registry(Generic[T]):
             # A plugin may register itself on import (decorator) or export the object directly.
             if ep.name not in self._entries:
                 self.add(ep.name, obj)
-
-
-def all_registries() -> dict[str, Registry]:
-    """Every registry panoptes defines, with its built-in entries imported."""
-    from panoptes import catalogue
-
-    return catalogue.registries()

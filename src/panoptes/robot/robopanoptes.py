@@ -6,7 +6,7 @@ Numbers from ../shared/docs/robot.md (joint table and camera table at the home p
 from __future__ import annotations
 
 from panoptes.robot.description import Camera, Joint, RobotDescription
-from panoptes.robot.registry import robots
+from panoptes.catalogue import robots
 
 _ANCHOR0 = 0.0305
 _SPACING = 0.0475

@@ -1,0 +1,27 @@
+"""Every registry panoptes defines. Built-in entries live in the modules listed with each registry
+and are imported on the first look-up, together with entry-point plugins (``panoptes.<name>``)."""
+
+from __future__ import annotations
+
+from panoptes.registry import Registry
+
+robots = Registry("robots", "robot", builtins=("panoptes.robot.robopanoptes",))
+encoders = Registry(
+    "encoders",
+    "encoder",
+    builtins=(
+        "panoptes.encoders.clip",
+        "panoptes.encoders.dino",
+        "panoptes.encoders.resnet",
+        "panoptes.encoders.efficientnet_lite",
+        "panoptes.encoders.tiny",
+    ),
+)
+pose_encodings = Registry("pose_encodings", "pose encoding", builtins=("panoptes.pose.encodings",))
+observations = Registry("observations", "observation variant", builtins=("panoptes.observations",))
+noise_schedulers = Registry("noise_schedulers", "noise scheduler", builtins=("panoptes.policy.schedulers",))
+tasks = Registry("tasks", "task", builtins=("panoptes.sim.tasks",))
+
+
+def registries() -> dict[str, Registry]:
+    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks)}

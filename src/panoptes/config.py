@@ -1,0 +1,352 @@
+"""Typed experiment configuration, read from declarative YAML deltas.
+
+An experiment file names the file(s) it ``inherit``s from (relative paths) and overrides only what
+differs; ``load_experiment`` deep-merges the chain, applies ``key.sub=value`` command-line overrides
+and builds the typed ``ExperimentConfig``. Unknown keys and bad values raise with the good ones listed.
+Catalogue choices (encoder, pose encoding, observation variant, task, robot) are checked against
+their registries when the config is read.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class BlinkMode(str, Enum):
+    MASK = "mask"  # attention key-padding mask: the runtime's input for a failed camera
+    BLACK = "black"  # the paper's black-image dropout (pose token kept)
+
+
+class SchedulerKind(str, Enum):
+    DDIM = "ddim"
+    DDPM = "ddpm"
+
+
+def _choice(value: Any, allowed: list[str], what: str) -> None:
+    if value not in allowed:
+        raise ValueError(f"{what} must be one of {allowed}, got {value!r}")
+
+
+@dataclass(kw_only=True)
+class EncoderConfig:
+    name: str = "clip-vit-b16"
+    frozen: bool = True
+    weights: str | None = None  # local weights file; see each encoder's docs for the env variable
+
+
+@dataclass(kw_only=True)
+class ObservationConfig:
+    variant: str = "whole-body"
+    center_crop: bool = True  # square centre crop before resizing (the release crops 640x480 to 480x480)
+
+
+@dataclass(kw_only=True)
+class JitterConfig:
+    enabled: bool = True
+    brightness: float = 0.3
+    contrast: float = 0.4
+    saturation: float = 0.5
+    hue: float = 0.08
+
+    def __post_init__(self) -> None:
+        for k in ("brightness", "contrast", "saturation"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"jitter.{k} must be >= 0, got {getattr(self, k)}")
+        if not 0 <= self.hue <= 0.5:
+            raise ValueError(f"jitter.hue must be in [0, 0.5], got {self.hue}")
+
+
+@dataclass(kw_only=True)
+class PoseConfig:
+    name: str = "view-linear"
+
+
+@dataclass(kw_only=True)
+class PolicyConfig:
+    T_o: int = 2
+    T_p: int = 16
+    T_a: int = 8
+    n_layers: int = 7
+    d_model: int = 768
+    n_heads: int = 8
+    d_ff: int = 3072
+    dropout: float = 0.1
+    image_dim: int = 384  # image-feature projection; d_model - image_dim is the pose encoding's width
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.T_a <= self.T_p):
+            raise ValueError(f"policy.T_a must be in [1, T_p={self.T_p}], got {self.T_a}")
+        if self.T_o < 1:
+            raise ValueError(f"policy.T_o must be >= 1, got {self.T_o}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"policy.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if not 0 < self.image_dim < self.d_model:
+            raise ValueError(f"policy.image_dim must be in (0, d_model={self.d_model}), got {self.image_dim}")
+
+
+@dataclass(kw_only=True)
+class DiffusionConfig:
+    scheduler: SchedulerKind = SchedulerKind.DDIM
+    train_steps: int = 50
+    inference_steps: int = 16
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+    input_perturbation: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.scheduler = SchedulerKind(self.scheduler)
+        _choice(self.beta_schedule, ["linear", "scaled_linear", "squaredcos_cap_v2"], "diffusion.beta_schedule")
+        _choice(self.prediction_type, ["epsilon", "sample", "v_prediction"], "diffusion.prediction_type")
+        if not 1 <= self.inference_steps <= self.train_steps:
+            raise ValueError(f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}")
+
+
+@dataclass(kw_only=True)
+class BlinkConfig:
+    p: float = 0.05  # per camera, per observation step
+    mode: BlinkMode = BlinkMode.MASK
+
+    def __post_init__(self) -> None:
+        self.mode = BlinkMode(self.mode)
+        if not 0 <= self.p < 1:
+            raise ValueError(f"blink.p must be in [0, 1), got {self.p}")
+
+
+@dataclass(kw_only=True)
+class OptimConfig:
+    lr: float = 3e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 2000
+    schedule: str = "cosine"
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(float(b) for b in self.betas)
+        _choice(self.schedule, ["cosine", "constant"], "optim.schedule")
+
+
+@dataclass(kw_only=True)
+class EMAConfig:
+    enabled: bool = True
+    power: float = 0.75
+    max_decay: float = 0.9999
+
+
+@dataclass(kw_only=True)
+class DataConfig:
+    path: str = "data/sweep"
+    batch_size: int = 32
+    num_workers: int = 2
+    decode_batch: int = 8  # samples decoded together inside a worker
+    shuffle_buffer: int = 256
+    feature_cache: bool = False  # precompute frozen-encoder features once, train on feature shards
+    cache_dir: str | None = None  # default: <data.path>/features
+    skip_corrupt: bool = False  # skip and count corrupt samples instead of raising
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass(kw_only=True)
+class TrainConfig:
+    max_epochs: int = 100
+    max_steps: int = -1
+    seed: int = 0
+    accelerator: str = "auto"
+    devices: int | str = "auto"
+    strategy: str = "auto"
+    num_nodes: int = 1
+    precision: str = "32-true"
+    limit_val_batches: int | float = 1.0
+    val_every_n_epochs: int = 1
+    log_every_n_steps: int = 10
+    gradient_clip: float | None = None
+    progress_bar: bool = True
+
+
+@dataclass(kw_only=True)
+class TrackingConfig:
+    enabled: bool = True
+    uri: str = "sqlite:///mlflow.db"
+    experiment: str = "panoptes"
+    run_name: str | None = None
+
+
+@dataclass(kw_only=True)
+class ExperimentConfig:
+    name: str
+    task: str = "sweep"
+    robot: str = "robopanoptes"
+    output_dir: str = "runs"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    jitter: JitterConfig = field(default_factory=JitterConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    blink: BlinkConfig = field(default_factory=BlinkConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    ema: EMAConfig = field(default_factory=EMAConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_plain(self)
+
+
+# ---- building dataclasses from plain data ----------------------------------------------------------
+
+def to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, tuple | list):
+        return [to_plain(x) for x in obj]
+    return obj
+
+
+def from_plain(cls: type, data: Any, where: str = "") -> Any:
+    """Build dataclass ``cls`` from nested dicts; unknown keys raise with the valid ones listed."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where or cls.__name__} must be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in {where or 'the experiment'}; valid keys: {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        sub = f"{where}.{name}" if where else name
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = from_plain(hint, value, sub)
+        else:
+            kwargs[name] = _coerce(hint, value, sub)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{where or 'experiment'}: {e}") from None
+
+
+def _coerce(hint: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(a, value, where)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(f"{where}: {value!r} fits none of {hint}")
+    if isinstance(hint, type) and issubclass(hint, Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            raise ValueError(f"{where} must be one of {[m.value for m in hint]}, got {value!r}") from None
+    if origin is tuple:
+        return tuple(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+# ---- YAML deltas -------------------------------------------------------------------------------------
+
+def deep_merge(base: dict, delta: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in delta.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def read_yaml_chain(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
+    path = Path(path).resolve()
+    if not path.exists():
+        raise FileNotFoundError(f"experiment file {path} does not exist")
+    if path in _seen:
+        raise ValueError(f"experiment inheritance loops: {' -> '.join(map(str, (*_seen, path)))}")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a mapping at the top level")
+    parents = data.pop("inherit", [])
+    parents = [parents] if isinstance(parents, str) else parents
+    merged: dict = {}
+    for parent in parents:
+        merged = deep_merge(merged, read_yaml_chain(path.parent / parent, (*_seen, path)))
+    return deep_merge(merged, data)
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """``["policy.T_a=4", "data.path=/tmp/x"]`` -> merged; values are parsed as YAML scalars."""
+    data = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like key.sub=value")
+        key, raw = item.split("=", 1)
+        node = data
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"override {item!r}: {p!r} is not a section")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return data
+
+
+def load_experiment(path: str | Path, overrides: list[str] | None = None, check_names: bool = True) -> ExperimentConfig:
+    data = apply_overrides(read_yaml_chain(path), overrides or [])
+    data.setdefault("name", Path(path).stem)
+    cfg = from_plain(ExperimentConfig, data)
+    if check_names:
+        check_catalogue_names(cfg)
+    return cfg
+
+
+def experiment_from_dict(data: dict) -> ExperimentConfig:
+    return from_plain(ExperimentConfig, data)
+
+
+def check_catalogue_names(cfg: ExperimentConfig) -> None:
+    """Every name chosen from a catalogue must be registered; the registries say which are."""
+    from panoptes import catalogue
+
+    catalogue.encoders.get(cfg.encoder.name)
+    catalogue.pose_encodings.get(cfg.pose.name)
+    catalogue.observations.get(cfg.observation.variant)
+    catalogue.tasks.get(cfg.task)
+    catalogue.robots.get(cfg.robot)

@@ -1,0 +1,54 @@
+"""Observation variants: which cameras a policy sees, and where their poses come from.
+
+The paper's baselines (robot.md): whole-body (21 body cameras), head (the tip camera), neck (four
+cameras) and top-down (one static external camera). For ``neck`` the paper does not say which four;
+we use the four head cameras around the lower part of the head (front, back, left, right), the ring
+just above the last joint, which is what "neck" most plausibly names on a snake whose tip is its head.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+from panoptes.catalogue import observations
+from panoptes.robot.description import RobotDescription
+
+
+class PoseSource(str, Enum):
+    FK = "fk"  # from forward kinematics of the current joint angles
+    STATIC = "static"  # fixed in the world (external cameras)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObservationVariant:
+    name: str
+    cameras: tuple[str, ...]
+    pose_source: PoseSource
+    paper_row: str
+
+    def check(self, robot: RobotDescription) -> None:
+        for c in self.cameras:
+            robot.camera(c)  # raises with the robot's camera names
+
+
+def _variant(name: str, cameras, pose_source: PoseSource, paper_row: str) -> ObservationVariant:
+    v = ObservationVariant(name=name, cameras=tuple(cameras), pose_source=pose_source, paper_row=paper_row)
+    observations.add(name, v)
+    return v
+
+
+def _body_cameras() -> tuple[str, ...]:
+    from panoptes.robot.robopanoptes import robopanoptes
+
+    return tuple(c.name for c in robopanoptes().body_cameras)
+
+
+WHOLE_BODY = _variant("whole-body", _body_cameras(), PoseSource.FK, "RoboPanoptes (all 21 body cameras)")
+HEAD = _variant("head", ("head_tip",), PoseSource.FK, "Head Camera")
+NECK = _variant("neck", ("head_front", "head_back", "head_left", "head_right"), PoseSource.FK, "Neck Cameras")
+TOP_DOWN = _variant("top-down", ("top_down",), PoseSource.STATIC, "Top-down Camera")
+
+
+def get_variant(name: str) -> ObservationVariant:
+    return observations.get(name)
