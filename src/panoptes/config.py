@@ -41,6 +41,7 @@ class EncoderConfig:
     name: str = "clip-vit-b16"
     frozen: bool = True
     weights: str | None = None  # local weights file; see each encoder's docs for the env variable
+    input_size: int | None = None  # override the encoder spec's input size (smaller = faster CPU runs)
 
 
 @dataclass(kw_only=True)
@@ -294,7 +295,13 @@ def deep_merge(base: dict, delta: dict) -> dict:
     return out
 
 
-def read_yaml_chain(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
+def read_layers(path: str | Path, _seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict]]:
+    """The inheritance chain of an experiment file as ``(file, delta)`` layers in merge order.
+
+    ``inherit`` names parent files (merged first, in order). ``profile`` names files merged right after
+    the root of the chain (``base.yaml``) and before every delta, so a compute profile such as
+    ``cpu.yaml`` shrinks the model without overriding what a variant changes (its encoder, say).
+    """
     path = Path(path).resolve()
     if not path.exists():
         raise FileNotFoundError(f"experiment file {path} does not exist")
@@ -305,10 +312,28 @@ def read_yaml_chain(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
         raise ValueError(f"{path} must hold a mapping at the top level")
     parents = data.pop("inherit", [])
     parents = [parents] if isinstance(parents, str) else parents
-    merged: dict = {}
+    profiles = data.pop("profile", [])
+    profiles = [profiles] if isinstance(profiles, str) else profiles
+    layers: list[tuple[Path, dict]] = []
     for parent in parents:
-        merged = deep_merge(merged, read_yaml_chain(path.parent / parent, (*_seen, path)))
-    return deep_merge(merged, data)
+        for layer in read_layers(path.parent / parent, (*_seen, path)):
+            if layer[0] not in [p for p, _ in layers]:
+                layers.append(layer)
+    profile_layers = [layer for prof in profiles for layer in read_layers(path.parent / prof, (*_seen, path))]
+    profile_layers = [pl for pl in profile_layers if pl[0] not in [p for p, _ in layers]]
+    layers = layers[:1] + profile_layers + layers[1:] if layers else profile_layers
+    layers.append((path, data))
+    return layers
+
+
+def read_yaml_chain(path: str | Path, profiles: list[str | Path] = ()) -> dict:
+    layers = read_layers(path)
+    extra = [layer for prof in profiles for layer in read_layers(prof) if layer[0] not in [p for p, _ in layers]]
+    layers = layers[:1] + extra + layers[1:]
+    merged: dict = {}
+    for _, delta in layers:
+        merged = deep_merge(merged, delta)
+    return merged
 
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
@@ -328,8 +353,13 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return data
 
 
-def load_experiment(path: str | Path, overrides: list[str] | None = None, check_names: bool = True) -> ExperimentConfig:
-    data = apply_overrides(read_yaml_chain(path), overrides or [])
+def load_experiment(
+    path: str | Path,
+    overrides: list[str] | None = None,
+    check_names: bool = True,
+    profiles: list[str | Path] = (),
+) -> ExperimentConfig:
+    data = apply_overrides(read_yaml_chain(path, profiles), overrides or [])
     data.setdefault("name", Path(path).stem)
     cfg = from_plain(ExperimentConfig, data)
     if check_names:

@@ -34,6 +34,7 @@ class Registry(Generic[T]):
         self._builtins = builtins  # modules that register the built-in entries, imported lazily
         self._entries: dict[str, T] = {}
         self._plugins_loaded = False
+        self._loading = False
 
     @property
     def entry_point_group(self) -> str:
@@ -80,15 +81,24 @@ class Registry(Generic[T]):
         return iter(self.names())
 
     def _load_plugins(self) -> None:
-        if self._plugins_loaded:
+        if self._plugins_loaded or self._loading:
             return
-        self._plugins_loaded = True
-        for module in self._builtins:
-            importlib.import_module(module)
-        for ep in metadata.entry_points(group=self.entry_point_group):
-            if ep.name in self._entries:
-                continue  # already imported through another path
-            obj = ep.load()
-            # A plugin may register itself on import (decorator) or export the object directly.
-            if ep.name not in self._entries:
-                self.add(ep.name, obj)
+        self._loading = True  # a built-in module may look itself up while it is imported
+        try:
+            for module in self._builtins:
+                importlib.import_module(module)
+            for ep in metadata.entry_points(group=self.entry_point_group):
+                if ep.name in self._entries:
+                    continue  # already imported through another path
+                obj = ep.load()
+                # A plugin may register itself on import (decorator) or export the object directly.
+                if ep.name not in self._entries:
+                    self.add(ep.name, obj)
+            self._plugins_loaded = True  # only once everything imported: a failure is retried, not hidden
+        finally:
+            self._loading = False
+
+    def reload_plugins(self) -> None:
+        """Look at the entry points again (after installing a plugin into a running interpreter)."""
+        self._plugins_loaded = False
+        self._load_plugins()

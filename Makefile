@@ -1,0 +1,75 @@
+# panoptes — run `make help` for the list of targets.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV     ?= .venv
+PY       := $(VENV)/bin/python
+PIP      := $(PY) -m pip
+PANOPTES := $(VENV)/bin/panoptes
+STAMP    := $(VENV)/.installed
+# Every install step uses the one constraints file (torch/torchvision pair, see README "Installing").
+PIPC     := $(PIP) install -c constraints.txt
+APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgl1
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+TASK  ?= sweep
+SEEDS ?= 0 1 2
+
+.PHONY: help
+help: ## Show this help
+	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
+
+.PHONY: sysdeps
+sysdeps: ## Install the system libraries for headless MuJoCo rendering (apt)
+	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] && echo "" || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): setup.cfg pyproject.toml constraints.txt hardware_drivers/setup.cfg
+	$(MAKE) sysdeps
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIPC) --upgrade pip
+	$(PIPC) torch==2.14.1 torchvision==0.29.1
+	$(PIPC) -e '.[sim,dev]'
+	$(PIPC) -e hardware_drivers
+	touch $@
+
+.PHONY: install
+install: $(STAMP) ## Create .venv and install panoptes, its extras and the hardware drivers
+
+.PHONY: test
+test: $(STAMP) ## Install everything (first run) and run the test suite
+	$(PY) -m pytest -q
+
+.PHONY: test-slow
+test-slow: $(STAMP) ## Run the slow tests too
+	$(PY) -m pytest -q -m "not gpu and not hardware"
+
+.PHONY: lint
+lint: $(STAMP) ## ruff lint and format check
+	$(VENV)/bin/ruff check src tests hardware_drivers plugins
+	$(VENV)/bin/ruff format --check src tests hardware_drivers plugins
+
+.PHONY: demo
+demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, evaluate, report
+	$(PY) -m panoptes.demo
+
+.PHONY: ablations
+ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TASK=sweep SEEDS="0 1"
+	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS)
+
+.PHONY: bench
+bench: $(STAMP) ## Print the benchmark figures (JSON lines)
+	$(PANOPTES) bench all
+
+.PHONY: mlflow-ui
+mlflow-ui: $(STAMP) ## Open the MLflow UI on http://127.0.0.1:5000 for ./mlflow.db
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlflow.db --host 127.0.0.1 --port 5000
+
+.PHONY: clean
+clean: ## Remove generated runs, data and caches (keeps .venv)
+	rm -rf runs outputs data mlflow.db mlartifacts .pytest_cache

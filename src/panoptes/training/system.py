@@ -1,0 +1,81 @@
+"""The Lightning system: wires the policy to its loss, optimiser, schedule and validation.
+
+The policy itself (encoder, pose encoding, diffusion transformer) is a plain ``nn.Module``; this module
+owns training concerns only. ``forward`` is inference.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+
+from panoptes.config import ExperimentConfig
+from panoptes.policy.model import WholeBodyPolicy
+from panoptes.robot.description import RobotDescription
+
+CHECKPOINT_KEY = "panoptes"
+
+
+class PolicySystem(pl.LightningModule):
+    def __init__(self, cfg: ExperimentConfig, robot: RobotDescription, stats: dict | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.robot = robot
+        self.policy = WholeBodyPolicy(cfg, robot, stats)
+        self.stats = stats
+
+    def set_stats(self, stats: dict) -> None:
+        self.stats = stats
+        self.policy.set_stats(stats)
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.policy.predict_action(obs)
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        out = self.policy.compute_loss(batch)
+        bs = batch["action"].shape[0]
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=bs)
+        return out["loss"]
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        bs = batch["action"].shape[0]
+        out = self.policy.compute_loss(batch)  # eval mode: no blink, no jitter
+        self.log("val/loss", out["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
+        # Sampled-action error: run the full denoising loop and compare with the demonstration.
+        gen = torch.Generator(device=batch["action"].device).manual_seed(batch_idx)
+        pred = self.policy.predict_action(batch, generator=gen)  # (B, T_p, J)
+        err = pred - batch["action"]
+        self.log("val/action_mse", err.pow(2).mean(), batch_size=bs, sync_dist=True)
+        self.log("val/action_mae_rad", err.abs().mean(), batch_size=bs, sync_dist=True)
+        T_a = self.cfg.policy.T_a
+        self.log("val/executed_mae_rad", err[:, :T_a].abs().mean(), batch_size=bs, sync_dist=True)
+
+    def configure_optimizers(self) -> Any:
+        from diffusers.optimization import get_scheduler
+
+        o = self.cfg.optim
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        name = "cosine" if o.schedule == "cosine" else "constant_with_warmup"
+        sched = get_scheduler(name, opt, num_warmup_steps=min(o.warmup_steps, total // 2), num_training_steps=total)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint[CHECKPOINT_KEY] = checkpoint_metadata(self.cfg, self.robot, self.policy, self.stats)
+
+
+def checkpoint_metadata(cfg: ExperimentConfig, robot: RobotDescription, policy: WholeBodyPolicy, stats) -> dict:
+    """Everything needed to rebuild the policy and refuse a mismatched robot; plain types only, so the
+    checkpoint loads with ``torch.load(weights_only=True)``."""
+    return {
+        "format": 1,
+        "config": cfg.to_dict(),
+        "robot": robot.name,
+        "description_id": robot.description_id,
+        "cameras": list(policy.camera_names),
+        "n_joints": robot.n_joints,
+        "stats": stats,
+    }
