@@ -40,8 +40,12 @@ def _choice(value: Any, allowed: list[str], what: str) -> None:
 class EncoderConfig:
     name: str = "clip-vit-b16"
     frozen: bool = True
-    weights: str | None = None  # local weights file; see each encoder's docs for the env variable
+    weights: str | None = None  # local weights file, or "random"; see each encoder's docs for the env variable
     input_size: int | None = None  # override the encoder spec's input size (smaller = faster CPU runs)
+
+    def __post_init__(self) -> None:
+        if self.input_size is not None and self.input_size < 1:
+            raise ValueError(f"encoder.input_size must be a positive integer or null, got {self.input_size}")
 
 
 @dataclass(kw_only=True)
@@ -148,15 +152,26 @@ class DataConfig:
     path: str = "data/sweep"
     batch_size: int = 32
     num_workers: int = 2
-    decode_batch: int = 8  # samples decoded together inside a worker
-    shuffle_buffer: int = 256
+    decode_batch: int = 8  # steps read and decoded (and encoded, for the feature cache) together inside a worker
+    shuffle_buffer: int = 256  # windows per worker; holds up to T_o x shuffle_buffer x N_cam x H x W x 3 bytes
     feature_cache: bool = False  # precompute frozen-encoder features once, train on feature shards
     cache_dir: str | None = None  # default: <data.path>/features
     skip_corrupt: bool = False  # skip and count corrupt samples instead of raising
+    pad_after: int | None = None  # most actions padded at an episode's end; None: policy.T_a - 1 (Diffusion Policy)
+    feature_precision: str = "fp32"  # encoder precision when building the cache: "fp32" or "bf16" (autocast)
+    feature_jitter_variants: int = 0  # colour-jittered copies per frame in the cache (train episodes); 0: clean only
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
+        for k in ("num_workers", "shuffle_buffer", "feature_jitter_variants"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"data.{k} must be >= 0, got {getattr(self, k)}")
+        if self.decode_batch < 1:
+            raise ValueError(f"data.decode_batch must be >= 1, got {self.decode_batch}")
+        if self.pad_after is not None and self.pad_after < 0:
+            raise ValueError(f"data.pad_after must be >= 0 or null, got {self.pad_after}")
+        _choice(self.feature_precision, ["fp32", "bf16"], "data.feature_precision")
 
 
 @dataclass(kw_only=True)

@@ -1,0 +1,444 @@
+"""The frozen-feature cache: a frozen encoder run once over every frame, then training on features.
+
+For every episode and every camera the variant needs, each frame goes through
+``encoder(encoder.normalize(encoder.resize(images)))`` under ``torch.no_grad`` (optionally bf16
+autocast), ``decode_batch`` steps x N_cam images per call. Optionally ``K`` colour-jittered copies per
+frame are stored too (train episodes only); training then picks one at random per (window, step,
+camera) and validation uses the clean one.
+
+Layout::
+
+    <cache_dir>/<config key>/cache.json             what the key covers (below)
+    <cache_dir>/<config key>/<episode>-<content key>/
+        features.npy      float16 (L, N_cam, V, F)  V = 1 + K; variant 0 is the clean frame
+        joints.npy        float32 (L, J)
+        action.npy        float32 (L, J)
+        camera_valid.npy  bool    (L, N_cam)
+        meta_ok.npy       bool    (L,)   False: the step's meta was unusable (data.skip_corrupt)
+        images_ok.npy     bool    (L,)   False: one of its images was
+        episode.json      id, length, V, errors (index, kind, message); written last
+
+Why ``.npy``: ``np.load(mmap_mode="r")`` maps a file without reading it, so memory stays bounded by
+the pages actually touched (the OS page cache is shared between workers), shuffled windows are random
+reads, files are written incrementally through ``open_memmap`` (one decode batch in RAM while
+building), and no new dependency is needed. Why float16: half the disk and page cache of float32;
+frozen-encoder features sit well inside its range (checked: out-of-range raises) and its relative
+error (5e-4) is below what bf16 autocast costs.
+
+**Keys.** The config key hashes the encoder's ``identity()`` (name, weights file and its size/mtime,
+spec), ``input_size`` and ``center_crop``, the camera list, the precision, the jitter variants and
+jitter identity, and the dataset folder. The content key of each episode hashes its manifest entry
+and its shard's size and mtime. A change to the config builds a new cache folder; a change to the
+data rebuilds only the episodes that changed (stale episode folders are removed, new episodes are
+added). Each episode folder is built under a temporary name and renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import logging
+import os
+import shutil
+import socket
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
+from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
+from panoptes.data.writer import atomic_write_text, read_manifest
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+PRECISIONS = ("fp32", "bf16")
+_FP16_MAX = float(np.finfo(np.float16).max)
+
+JitterFn = Callable[[torch.Tensor, torch.Generator], torch.Tensor]  # (M, 3, S, S) [0, 1] -> same, own draw per image
+
+
+def _digest(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def policy_jitter(jitter_cfg: Any) -> tuple[JitterFn, str]:
+    """The policy's colour jitter as the cache's hook, and its identity for the key.
+
+    Expects ``panoptes.policy.augment.colour_jitter(images, cfg, generator=None) -> images`` on float
+    (M, 3, S, S) in [0, 1], drawing independent parameters per image.
+    """
+    try:
+        augment = importlib.import_module("panoptes.policy.augment")
+    except ModuleNotFoundError as e:
+        if e.name not in ("panoptes.policy", "panoptes.policy.augment"):
+            raise
+        raise RuntimeError(
+            "data.feature_jitter_variants > 0 needs the policy's colour jitter (panoptes.policy.augment), which is "
+            "not in this tree; set data.feature_jitter_variants=0, or pass jitter= to DemoDataModule"
+        ) from None
+    fn = getattr(augment, "colour_jitter", None)
+    if fn is None:
+        raise RuntimeError(
+            "panoptes.policy.augment has no colour_jitter(images, cfg, generator=None); pass jitter= to DemoDataModule"
+        )
+    fields = {k: getattr(jitter_cfg, k) for k in ("brightness", "contrast", "saturation", "hue")}
+    return (
+        lambda x, g: fn(x, jitter_cfg, generator=g)
+    ), f"panoptes.policy.augment.colour_jitter{json.dumps(fields, sort_keys=True)}"
+
+
+@dataclass(frozen=True, kw_only=True)
+class CacheSettings:
+    cameras: tuple[str, ...]
+    center_crop: bool = True
+    precision: str = "fp32"  # "fp32" or "bf16" (autocast)
+    jitter_variants: int = 0  # K jittered copies per frame, train episodes only
+    jitter_id: str | None = None  # identity of the jitter function and its settings (part of the key)
+    decode_batch: int = 8
+    skip_corrupt: bool = False
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"feature precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        if self.jitter_variants < 0:
+            raise ValueError(f"jitter_variants must be >= 0, got {self.jitter_variants}")
+        if self.jitter_variants and not self.jitter_id:
+            raise ValueError("jitter_variants > 0 needs a jitter function and its jitter_id")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EpisodeFeatures:
+    episode_id: str
+    path: Path
+    length: int
+    n_variants: int
+    errors: tuple[dict[str, Any], ...] = ()
+
+    def load(self, name: str, mmap: bool = False) -> np.ndarray:
+        return np.load(self.path / f"{name}.npy", mmap_mode="r" if mmap else None)
+
+
+@dataclass(kw_only=True)
+class FeatureCache:
+    path: Path  # the config folder
+    key: str
+    payload: dict[str, Any]
+    episodes: list[EpisodeFeatures]  # manifest order
+    built: list[str] = field(default_factory=list)  # episode ids computed by this call
+    reused: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)  # stale episode folders deleted
+    stats: LoaderStats = field(default_factory=LoaderStats)  # corruption met while building
+
+
+def cache_key(encoder: Any, settings: CacheSettings, root: Path) -> tuple[str, dict[str, Any]]:
+    payload = {
+        "format": FORMAT_VERSION,
+        "encoder": encoder.identity(),
+        "input_size": int(encoder.spec.input_size),
+        "center_crop": settings.center_crop,
+        "cameras": list(settings.cameras),
+        "precision": settings.precision,
+        "jitter_variants": settings.jitter_variants,
+        "jitter": settings.jitter_id if settings.jitter_variants else None,
+        "dataset": str(root.resolve()),
+    }
+    return _digest(payload), payload
+
+
+def content_key(entry: dict[str, Any], shard: Path) -> str:
+    st = shard.stat()
+    return _digest({"entry": entry, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+
+
+def build_feature_cache(
+    root: str | os.PathLike,
+    encoder: Any,
+    settings: CacheSettings,
+    *,
+    cache_dir: str | os.PathLike | None = None,
+    jitter: JitterFn | None = None,
+    image_hw: tuple[int, int] | None = None,
+) -> FeatureCache:
+    """Build what is missing or stale and return the cache (reused episodes are not touched)."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    if settings.jitter_variants and jitter is None:
+        raise ValueError("jitter_variants > 0 needs a jitter function")
+    key, payload = cache_key(encoder, settings, root)
+    cfg_dir = Path(cache_dir if cache_dir is not None else root / "features") / key
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(cfg_dir / "cache.json", json.dumps(payload, indent=1, sort_keys=True, default=str))
+    cache = FeatureCache(path=cfg_dir, key=key, payload=payload, episodes=[])
+    wanted = {}
+    for entry, src in zip(manifest["episodes"], episode_sources(root, manifest)):
+        wanted[f"{src.episode_id}-{content_key(entry, src.path)}"] = src
+    _remove_stale(cfg_dir, set(wanted), cache)
+    for name, src in wanted.items():
+        final = cfg_dir / name
+        if not (final / "episode.json").exists():
+            _build_episode(src, final, encoder, settings, jitter, image_hw, cache.stats)
+            cache.built.append(src.episode_id)
+        else:
+            cache.reused.append(src.episode_id)
+        info = json.loads((final / "episode.json").read_text())
+        cache.episodes.append(
+            EpisodeFeatures(
+                episode_id=src.episode_id,
+                path=final,
+                length=info["length"],
+                n_variants=info["n_variants"],
+                errors=tuple(info["errors"]),
+            )
+        )
+    if cache.built:
+        log.info("feature cache %s: built %d episode(s), reused %d", cfg_dir, len(cache.built), len(cache.reused))
+    return cache
+
+
+def _remove_stale(cfg_dir: Path, wanted: set[str], cache: FeatureCache) -> None:
+    host = socket.gethostname()
+    for d in cfg_dir.iterdir():
+        if not d.is_dir() or d.name in wanted:
+            continue
+        if d.name.startswith(".building-"):  # .building-<name>-<host>-<pid>: leave live builders alone
+            *_, d_host, pid = d.name.rsplit("-", 2)
+            if d_host != host or _alive(int(pid)):
+                continue
+        else:
+            cache.removed.append(d.name)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _build_episode(
+    src: EpisodeSource,
+    final: Path,
+    encoder: Any,
+    settings: CacheSettings,
+    jitter: JitterFn | None,
+    image_hw: tuple[int, int] | None,
+    stats: LoaderStats,
+) -> None:
+    tmp = final.parent / f".building-{final.name}-{socket.gethostname()}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        seed = int(hashlib.sha256(final.name.encode()).hexdigest()[:15], 16)  # reproducible jitter per episode content
+        _compute_episode(src, tmp, encoder, settings, jitter, image_hw, stats, seed)
+        try:
+            os.rename(tmp, final)  # the commit point
+        except OSError:
+            if not (final / "episode.json").exists():  # someone else committed it meanwhile otherwise
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _compute_episode(
+    src: EpisodeSource,
+    out: Path,
+    encoder: Any,
+    settings: CacheSettings,
+    jitter: JitterFn | None,
+    image_hw: tuple[int, int] | None,
+    stats: LoaderStats,
+    seed: int,
+) -> None:
+    L, N, J = src.length, len(settings.cameras), src.n_joints
+    V = 1 + (settings.jitter_variants if src.split == "train" else 0)
+    F = int(encoder.spec.feature_dim)
+    params = list(encoder.parameters())
+    device = params[0].device if params else torch.device("cpu")
+    features = np.lib.format.open_memmap(out / "features.npy", mode="w+", dtype=np.float16, shape=(L, N, V, F))
+    joints, action = np.zeros((L, J), np.float32), np.zeros((L, J), np.float32)
+    valid = np.zeros((L, N), bool)
+    meta_ok, images_ok = np.zeros(L, bool), np.zeros(L, bool)
+    errors: list[dict[str, Any]] = []
+    generator = torch.Generator(device=device).manual_seed(seed)
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        for chunk in iter_step_chunks(
+            src,
+            settings.cameras,
+            decode_batch=settings.decode_batch,
+            skip_corrupt=settings.skip_corrupt,
+            image_hw=image_hw,
+        ):
+            idx = chunk.indices
+            joints[idx], action[idx], valid[idx] = chunk.joints, chunk.action, chunk.camera_valid
+            meta_ok[idx], images_ok[idx] = chunk.meta_ok, chunk.images_ok
+            for i, err in enumerate(chunk.errors):
+                if err is not None:
+                    errors.append(_error_record(int(idx[i]), err, stats))
+            good = [i for i in range(len(chunk)) if chunk.images[i] is not None]
+            if good:
+                images = np.stack([chunk.images[i] for i in good])  # (n, N, H, W, 3)
+                feats = _encode(encoder, images, V, jitter, generator, device, settings.precision)  # (n, N, V, F)
+                if not np.isfinite(feats).all() or np.abs(feats).max() > _FP16_MAX:
+                    raise ValueError(
+                        f"{src.path}: encoder features around {chunk.keys[good[0]]!r} are non-finite or exceed float16's range"
+                    )
+                features[idx[good]] = feats.astype(np.float16)
+        features.flush()
+    finally:
+        encoder.train(was_training)
+        del features
+    for name, arr in (
+        ("joints", joints),
+        ("action", action),
+        ("camera_valid", valid),
+        ("meta_ok", meta_ok),
+        ("images_ok", images_ok),
+    ):
+        np.save(out / f"{name}.npy", arr)
+    info = {"id": src.episode_id, "length": L, "n_variants": V, "cameras": list(settings.cameras), "errors": errors}
+    (out / "episode.json").write_text(json.dumps(info))
+
+
+def _error_record(index: int, err: Exception, stats: LoaderStats) -> dict[str, Any]:
+    if isinstance(err, CorruptShardError):
+        kind = "shard" if index == err.first_missing else "lost"
+        stats.missing_steps += 1
+        stats.corrupt_shards += kind == "shard"
+    else:
+        kind = "sample"
+        stats.corrupt_samples += 1
+    if kind != "lost":
+        stats.note(err)
+    return {"index": index, "kind": kind, "message": str(err)}
+
+
+def _encode(
+    encoder: Any,
+    images: np.ndarray,
+    n_variants: int,
+    jitter: JitterFn | None,
+    generator: torch.Generator,
+    device: torch.device,
+    precision: str,
+) -> np.ndarray:
+    """(n, N, H, W, 3) uint8 -> (n, N, V, F) float32: the clean frame, then V - 1 jittered copies."""
+    n, N = images.shape[:2]
+    x = torch.from_numpy(images.reshape(n * N, *images.shape[2:])).to(device)  # (n*N, H, W, 3)
+    out = []
+    with torch.no_grad():
+        pixels = encoder.resize(x)  # (n*N, 3, S, S) in [0, 1]
+        for v in range(n_variants):
+            p = pixels if v == 0 else jitter(pixels, generator)
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                f = encoder(encoder.normalize(p))  # (n*N, F)
+            out.append(f.float().reshape(n, N, -1))
+    return torch.stack(out, dim=2).cpu().numpy()
+
+
+# ---- training on the cache --------------------------------------------------------------------------
+
+
+class FeatureWindows(PlannedWindows):
+    """Windows of cached features, read from memory-mapped episode files (random access, so a slot's
+    windows are fully permuted instead of going through a shuffle buffer)."""
+
+    obs_key = "features"
+    stream_shuffle = False
+    _OPEN_LIMIT = 128  # memory-mapped feature files kept open per process
+
+    def __init__(
+        self,
+        *,
+        episodes: Sequence[EpisodeFeatures],
+        spec: WindowSpec,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        use_variants: bool = False,
+    ) -> None:
+        self.episodes = list(episodes)
+        self.use_variants = use_variants
+        # The small per-step arrays live in RAM (L x J floats per episode); features stay on disk.
+        self._small = [
+            {n: e.load(n) for n in ("joints", "action", "camera_valid", "meta_ok", "images_ok")} for e in self.episodes
+        ]
+        self._open: OrderedDict[int, np.ndarray] = OrderedDict()
+        super().__init__(
+            windows_per_episode=[spec.n_windows(e.length) for e in self.episodes],
+            spec=spec,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            seed=seed,
+            rank=rank,
+            world_size=world_size,
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_open"] = OrderedDict()  # memory maps are reopened in each worker
+        return state
+
+    def _features(self, e: int) -> np.ndarray:
+        if e in self._open:
+            self._open.move_to_end(e)
+        else:
+            self._open[e] = self.episodes[e].load("features", mmap=True)  # (L, N, V, F) float16
+            if len(self._open) > self._OPEN_LIMIT:
+                self._open.popitem(last=False)
+        return self._open[e]
+
+    def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
+        spec = self.spec
+        for seg in plan.segments:  # count corruption once: on the slot owning the step (see windows.py)
+            ep = self.episodes[seg.episode]
+            own_hi = ep.length - 1 if seg.t_stop == spec.n_windows(ep.length) else seg.t_stop - 1
+            for err in ep.errors:
+                if seg.t_start <= err["index"] <= own_hi:
+                    stats.missing_steps += err["kind"] in ("shard", "lost")
+                    stats.corrupt_shards += err["kind"] == "shard"
+                    stats.corrupt_samples += err["kind"] == "sample"
+                    if err["kind"] != "lost":
+                        stats.note(RuntimeError(err["message"]))
+        items = [(s.episode, t) for s in plan.segments for t in range(s.t_start, s.t_stop)]
+        order = rng.permutation(len(items)) if self.shuffle else range(len(items))
+        for j in order:
+            e, t = items[j]
+            small, L = self._small[e], self.episodes[e].length
+            obs_idx, act_idx = spec.obs_steps(t, L), spec.action_steps(t, L)
+            if not (
+                small["meta_ok"][obs_idx].all()
+                and small["images_ok"][obs_idx].all()
+                and small["meta_ok"][act_idx].all()
+            ):
+                stats.dropped_windows += 1
+                continue
+            feats = np.asarray(self._features(e)[obs_idx])  # (T_o, N, V, F)
+            V = feats.shape[2]
+            if self.use_variants and V > 1:
+                pick = rng.integers(1, V, size=feats.shape[:2])  # (T_o, N): one jittered copy each
+            else:
+                pick = np.zeros(feats.shape[:2], np.int64)
+            obs = np.take_along_axis(feats, pick[:, :, None, None], axis=2)[:, :, 0]  # (T_o, N, F)
+            yield Window(
+                episode=e,
+                t=t,
+                obs=obs,
+                camera_valid=small["camera_valid"][obs_idx],
+                joints=small["joints"][obs_idx],
+                action=small["action"][act_idx],
+            )

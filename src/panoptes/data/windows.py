@@ -1,0 +1,590 @@
+"""Training windows from each episode's step stream, split exactly once over ranks and workers.
+
+**A window** at step ``t`` of an episode of length ``L`` holds the ``T_o`` observations
+``o_{t-T_o+1} .. o_t`` (images, camera_valid, joints) and the ``T_p`` actions ``a_t .. a_{t+T_p-1}``
+(contracts.md; Diffusion Policy's convention). Indices outside the episode are clamped: observations
+before step 0 repeat step 0, actions after step ``L-1`` repeat ``a_{L-1}``.
+
+**Which t are sampled**: ``t = 0, 1, ..., t_max`` with
+``t_max = max(0, min(L - 1, L - T_p + pad_after))``; ``pad_after`` (default ``T_a - 1``, Diffusion
+Policy's ``pad_after``) is the most action steps a window may pad at the episode's end. So every
+window starts on a real step, at most ``T_o - 1`` observations are padded at the start, at most
+``pad_after`` actions at the end, and an episode shorter than ``T_p - pad_after`` still gives one
+window (t = 0). ``WindowSpec.n_windows(L) = t_max + 1``.
+
+**The epoch plan** (``plan_slot``), computed from the episode lengths alone, so every rank and worker
+derives the same plan without talking to the others:
+
+1. The episodes are permuted by a generator seeded with ``(seed, epoch)`` (identity when not
+   shuffling) and their windows laid end to end: ``N`` windows, numbered ``0 .. N-1``.
+2. Rank ``r`` of ``W`` takes the contiguous range ``[r*N//W, (r+1)*N//W)``: the ranges partition the
+   numbers, sizes differ by at most one.
+3. Every rank makes the same number of batches, ``nb = ceil(ceil(N/W) / B)``, so DDP never waits on a
+   rank that ran out. A rank with one window fewer takes it out of its last batch(es) (sizes
+   ``B, ..., B, x, 1..``; needs ``floor(N/W) >= nb``, i.e. ``B >= 2`` when ``W`` does not divide ``N``).
+4. Worker ``k`` of ``K`` takes the rank's batches ``[k*nb//K, (k+1)*nb//K)`` and the windows they hold.
+5. Windows map back to (episode, t) segments; a worker reads only the shards its segments touch,
+   decodes only the steps its windows observe, and mixes its windows in a shuffle buffer seeded with
+   ``(seed, epoch, rank, worker)``.
+
+Every window of the epoch is therefore yielded exactly once over all (rank, worker) slots, and each
+batch is collated inside the worker, straight into shared memory (``batch_size=None`` in the loader:
+one IPC per batch, no copy). Steps are read and decoded ``decode_batch`` at a time; each frame is
+decoded once per epoch. Decoded frames held per worker: at most ``T_o x shuffle_buffer + T_p +
+decode_batch`` steps of ``N_cam x H x W x 3`` bytes (windows share their frames).
+
+Corrupt data (``data.skip_corrupt``): a window that needs an unusable step (for its observations: meta
+and images; for its actions: meta) is dropped, never padded over. Counts are per slot and attached to
+each batch under ``"_stats"``; ``WindowLoader`` sums them into ``.stats`` at the end of the epoch and
+logs them. Each corrupt step is counted once over all slots: by the slot whose windows start on it
+(the last segment of an episode also owns the tail steps past ``t_max``). Under DDP a slot short of
+windows fills its batches with usable windows of the episodes that follow its range (so those are
+seen twice; ``repeated_windows``) to keep every rank's batch count, and logs a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from itertools import islice
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from panoptes.data.reader import CorruptSampleError, CorruptShardError, EpisodeSource, iter_step_chunks
+
+log = logging.getLogger(__name__)
+
+_MAX_EXAMPLES = 10
+
+
+@dataclass(frozen=True, kw_only=True)
+class WindowSpec:
+    T_o: int
+    T_p: int
+    pad_after: int  # most padded actions at an episode's end; Diffusion Policy uses T_a - 1
+
+    def __post_init__(self) -> None:
+        if self.T_o < 1 or self.T_p < 1:
+            raise ValueError(f"T_o and T_p must be >= 1, got T_o={self.T_o}, T_p={self.T_p}")
+        if not 0 <= self.pad_after <= self.T_p - 1:
+            raise ValueError(f"pad_after must be in [0, T_p - 1 = {self.T_p - 1}], got {self.pad_after}")
+
+    def n_windows(self, length: int) -> int:
+        """Windows of an episode of ``length`` steps: t = 0 .. t_max."""
+        if length < 1:
+            return 0
+        return max(0, min(length - 1, length - self.T_p + self.pad_after)) + 1
+
+    def obs_steps(self, t: int, length: int) -> np.ndarray:
+        """(T_o,) step indices of the observations of window t (clamped at 0)."""
+        return np.clip(np.arange(t - self.T_o + 1, t + 1), 0, length - 1)
+
+    def action_steps(self, t: int, length: int) -> np.ndarray:
+        """(T_p,) step indices of the actions of window t (clamped at length - 1)."""
+        return np.clip(np.arange(t, t + self.T_p), 0, length - 1)
+
+
+# ---- the epoch plan ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class Segment:
+    """Windows ``t_start <= t < t_stop`` of episode ``episode`` (an index into the dataset's episodes)."""
+
+    episode: int
+    t_start: int
+    t_stop: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class SlotPlan:
+    """What one (rank, worker) slot yields in one epoch."""
+
+    rank: int
+    world_size: int
+    worker: int
+    num_workers: int
+    epoch: int
+    segments: tuple[Segment, ...]
+    batch_sizes: tuple[int, ...]
+
+    @property
+    def n_windows(self) -> int:
+        return sum(self.batch_sizes)
+
+
+def batches_per_rank(total_windows: int, world_size: int, batch_size: int) -> int:
+    """The batch count every rank yields per epoch."""
+    return math.ceil(math.ceil(total_windows / world_size) / batch_size)
+
+
+def _batch_sizes(n: int, n_batches: int, batch_size: int) -> list[int]:
+    """``n`` windows in exactly ``n_batches`` batches of at most ``batch_size``: full batches first."""
+    sizes = [batch_size] * n_batches
+    excess = n_batches * batch_size - n
+    for i in reversed(range(n_batches)):
+        take = min(excess, sizes[i] - 1)
+        sizes[i] -= take
+        excess -= take
+    return sizes
+
+
+def episode_order(n_episodes: int, *, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    """The epoch's episode order, the same on every rank and worker."""
+    if not shuffle:
+        return np.arange(n_episodes)
+    return np.random.default_rng([seed, epoch]).permutation(n_episodes)
+
+
+def check_plan(total_windows: int, *, world_size: int, batch_size: int) -> None:
+    """Raise when the windows cannot be split into equal batch counts over the ranks."""
+    nb = batches_per_rank(total_windows, world_size, batch_size)
+    smallest = total_windows // world_size
+    if smallest < nb or total_windows == 0:
+        raise ValueError(
+            f"{total_windows} windows cannot give each of {world_size} rank(s) the same number of batches "
+            f"({nb}) with batch_size={batch_size}: the smallest rank has {smallest} windows. Use batch_size >= 2, "
+            "more episodes, or fewer ranks"
+        )
+
+
+def plan_slot(
+    windows_per_episode: Sequence[int],
+    *,
+    batch_size: int,
+    rank: int = 0,
+    world_size: int = 1,
+    worker: int = 0,
+    num_workers: int = 1,
+    seed: int = 0,
+    epoch: int = 0,
+    shuffle: bool = True,
+) -> SlotPlan:
+    """The segments and batch sizes of slot (rank, worker) in ``epoch``; see the module docstring."""
+    if not (0 <= rank < world_size and 0 <= worker < num_workers):
+        raise ValueError(
+            f"need 0 <= rank < world_size and 0 <= worker < num_workers, got {rank}/{world_size}, {worker}/{num_workers}"
+        )
+    counts = np.asarray(windows_per_episode, dtype=np.int64)
+    total = int(counts.sum())
+    check_plan(total, world_size=world_size, batch_size=batch_size)
+    nb = batches_per_rank(total, world_size, batch_size)
+    r_lo, r_hi = rank * total // world_size, (rank + 1) * total // world_size
+    sizes = _batch_sizes(r_hi - r_lo, nb, batch_size)
+    b_lo, b_hi = worker * nb // num_workers, (worker + 1) * nb // num_workers
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    lo, hi = r_lo + int(offsets[b_lo]), r_lo + int(offsets[b_hi])
+    order = episode_order(len(counts), seed=seed, epoch=epoch, shuffle=shuffle)
+    starts = np.concatenate([[0], np.cumsum(counts[order])])
+    segments = []
+    for j, e in enumerate(order):
+        s, t = max(lo, int(starts[j])), min(hi, int(starts[j + 1]))
+        if s < t:
+            segments.append(Segment(episode=int(e), t_start=s - int(starts[j]), t_stop=t - int(starts[j])))
+    return SlotPlan(
+        rank=rank,
+        world_size=world_size,
+        worker=worker,
+        num_workers=num_workers,
+        epoch=epoch,
+        segments=tuple(segments),
+        batch_sizes=tuple(sizes[b_lo:b_hi]),
+    )
+
+
+# ---- windows, stats, batches ------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class Window:
+    episode: int
+    t: int
+    obs: Sequence[np.ndarray] | np.ndarray  # T_o entries: (N_cam, H, W, 3) uint8 images or (N_cam, F) features
+    camera_valid: np.ndarray  # (T_o, N_cam) bool
+    joints: np.ndarray  # (T_o, J)
+    action: np.ndarray  # (T_p, J)
+
+
+@dataclass(kw_only=True)
+class LoaderStats:
+    """One epoch's counts (per slot in the workers, summed by WindowLoader)."""
+
+    windows: int = 0  # windows yielded (repeats excluded)
+    dropped_windows: int = 0  # windows that needed an unusable step
+    corrupt_samples: int = 0
+    corrupt_shards: int = 0  # truncated, short or out-of-order shards
+    missing_steps: int = 0  # steps lost to those shards
+    repeated_windows: int = 0  # DDP: windows repeated to keep every rank's batch count
+    examples: list[str] = field(default_factory=list)  # the first few errors, with file and key
+
+    @property
+    def corrupt(self) -> bool:
+        return bool(self.corrupt_samples or self.corrupt_shards or self.dropped_windows)
+
+    def note(self, error: Exception) -> None:
+        if len(self.examples) < _MAX_EXAMPLES:
+            self.examples.append(str(error))
+
+    @classmethod
+    def total(cls, parts: Iterable[dict[str, Any]]) -> LoaderStats:
+        out = cls()
+        for p in parts:
+            for k, v in p.items():
+                if k == "examples":
+                    out.examples.extend(v[: _MAX_EXAMPLES - len(out.examples)])
+                elif hasattr(out, k):
+                    setattr(out, k, getattr(out, k) + v)
+        return out
+
+
+def shuffle_buffer(items: Iterable[Any], size: int, rng: np.random.Generator) -> Iterator[Any]:
+    """Fill a buffer of ``size``, then yield a random element for every new one; drain in random order."""
+    buf: list[Any] = []
+    for x in items:
+        if len(buf) < size:
+            buf.append(x)
+            continue
+        i = int(rng.integers(size))
+        yield buf[i]
+        buf[i] = x
+    rng.shuffle(buf)
+    yield from buf
+
+
+class PlannedWindows(IterableDataset):
+    """Base of the window datasets: plans the epoch per (rank, worker) slot, batches and collates.
+
+    Subclasses implement ``slot_windows(plan, rng, stats)``, yielding the plan's windows. Yields dicts
+    ``{obs_key, camera_valid, joints, action, episode, t, _stats}`` (contracts.md plus the window
+    identity: ``episode`` indexes the dataset's episodes, ``t`` the window's step).
+    """
+
+    obs_key = "images"
+    stream_shuffle = True  # windows arrive in episode order: mix them in a shuffle buffer
+
+    def __init__(
+        self,
+        *,
+        windows_per_episode: Sequence[int],
+        spec: WindowSpec,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle_buffer: int = 0,
+    ) -> None:
+        super().__init__()
+        self.windows_per_episode = [int(n) for n in windows_per_episode]
+        self.spec = spec
+        self.batch_size = int(batch_size)
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.rank, self.world_size = int(rank), int(world_size)
+        self.shuffle_buffer = int(shuffle_buffer)
+        self.epoch = 0
+        check_plan(self.n_windows, world_size=self.world_size, batch_size=self.batch_size)
+
+    @property
+    def n_windows(self) -> int:
+        return sum(self.windows_per_episode)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:  # batches of this rank (the same on every rank)
+        return batches_per_rank(self.n_windows, self.world_size, self.batch_size)
+
+    def plan(self, worker: int = 0, num_workers: int = 1) -> SlotPlan:
+        return plan_slot(
+            self.windows_per_episode,
+            batch_size=self.batch_size,
+            rank=self.rank,
+            world_size=self.world_size,
+            worker=worker,
+            num_workers=num_workers,
+            seed=self.seed,
+            epoch=self.epoch,
+            shuffle=self.shuffle,
+        )
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        info = get_worker_info()
+        worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        return self.iter_slot(self.plan(worker, num_workers))
+
+    def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
+        raise NotImplementedError
+
+    def iter_slot(self, plan: SlotPlan) -> Iterator[dict[str, Any]]:
+        """The batches of one slot (what a worker yields); usable directly to simulate slots."""
+        stats = LoaderStats()
+        rng = np.random.default_rng([self.seed, plan.epoch, plan.rank, plan.worker])
+        windows = self.slot_windows(plan, rng, stats)
+        if self.shuffle and self.stream_shuffle and self.shuffle_buffer > 1:
+            windows = shuffle_buffer(windows, self.shuffle_buffer, rng)
+        it = iter(windows)
+        fallback: Iterator[Window] | None = None
+        n_batches = len(plan.batch_sizes)
+        for b, size in enumerate(plan.batch_sizes):
+            batch = list(islice(it, size))
+            if b == n_batches - 1 and any(True for _ in it):  # drained, so the last batch's stats are final
+                raise RuntimeError(f"slot {plan.rank}/{plan.worker} produced more windows than its plan; this is a bug")
+            stats.windows += len(batch)
+            if len(batch) < size:  # windows were dropped (skip_corrupt)
+                if self.world_size == 1:
+                    if batch:
+                        yield self.collate(batch, stats, plan)
+                    return
+                fallback = fallback or self._fallback_windows(plan, rng)
+                fill = list(islice(fallback, size - len(batch)))
+                stats.repeated_windows += len(fill)
+                log.warning(
+                    "rank %d worker %d: repeating %d window(s) to keep the DDP batch count (corrupt data skipped)",
+                    plan.rank,
+                    plan.worker,
+                    len(fill),
+                )
+                batch += fill
+            yield self.collate(batch, stats, plan)
+
+    def _fallback_windows(self, plan: SlotPlan, rng: np.random.Generator) -> Iterator[Window]:
+        """Usable windows from the episodes after this slot's range (wrapping round), endlessly; under DDP
+        they stand in for dropped ones so that every rank keeps its batch count."""
+        whole = plan_slot(
+            self.windows_per_episode, batch_size=self.batch_size, seed=self.seed, epoch=plan.epoch, shuffle=self.shuffle
+        ).segments  # every window, in epoch order
+        last = plan.segments[-1] if plan.segments else None
+        k = next((i + 1 for i, s in enumerate(whole) if last is not None and s.episode == last.episode), 0)
+        rotated = SlotPlan(
+            rank=plan.rank,
+            world_size=1,
+            worker=plan.worker,
+            num_workers=1,
+            epoch=plan.epoch,
+            segments=whole[k:] + whole[:k],
+            batch_sizes=(),
+        )
+        while True:
+            found = False
+            for w in self.slot_windows(rotated, rng, LoaderStats()):  # counted already, by their own slots
+                found = True
+                yield w
+            if not found:
+                raise RuntimeError(
+                    f"rank {plan.rank} worker {plan.worker}: no usable window in the whole dataset to keep "
+                    "the batch count DDP needs; run validate_dataset and fix or remove the shards"
+                )
+
+    def collate(self, batch: list[Window], stats: LoaderStats, plan: SlotPlan) -> dict[str, Any]:
+        first = np.asarray(batch[0].obs[0])
+        shape = (len(batch), self.spec.T_o, *first.shape)  # (B, T_o, N_cam, H, W, 3) or (B, T_o, N_cam, F)
+        obs_t = torch.empty(shape, dtype=torch.uint8 if first.dtype == np.uint8 else torch.float32)
+        if get_worker_info() is not None:  # fill shared memory directly: the batch then crosses over uncopied
+            obs_t.share_memory_()
+        obs = obs_t.numpy()
+        for b, w in enumerate(batch):
+            for i in range(self.spec.T_o):
+                obs[b, i] = w.obs[i]
+        return {
+            self.obs_key: obs_t,
+            "camera_valid": torch.from_numpy(np.stack([w.camera_valid for w in batch]).astype(bool)),  # (B, T_o, N_cam)
+            "joints": torch.from_numpy(np.stack([w.joints for w in batch]).astype(np.float32)),  # (B, T_o, J)
+            "action": torch.from_numpy(np.stack([w.action for w in batch]).astype(np.float32)),  # (B, T_p, J)
+            "episode": torch.tensor([w.episode for w in batch], dtype=torch.int64),  # (B,)
+            "t": torch.tensor([w.t for w in batch], dtype=torch.int64),  # (B,)
+            "_stats": {"slot": (plan.rank, plan.worker), **asdict(stats)},
+        }
+
+
+@dataclass(slots=True)
+class _Step:
+    meta_ok: bool
+    images_ok: bool
+    images: np.ndarray | None  # (N_cam, H, W, 3)
+    joints: np.ndarray  # (J,)
+    action: np.ndarray  # (J,)
+    camera_valid: np.ndarray  # (N_cam,)
+
+
+class ImageWindows(PlannedWindows):
+    """Windows of decoded images, streamed from the shards (one shard = one episode)."""
+
+    obs_key = "images"
+
+    def __init__(
+        self,
+        *,
+        sources: Sequence[EpisodeSource],
+        cameras: Sequence[str],
+        spec: WindowSpec,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle_buffer: int = 0,
+        decode_batch: int = 8,
+        skip_corrupt: bool = False,
+        image_hw: tuple[int, int] | None = None,
+    ) -> None:
+        self.sources = list(sources)
+        self.cameras = list(cameras)
+        self.decode_batch = int(decode_batch)
+        self.skip_corrupt = skip_corrupt
+        self.image_hw = image_hw
+        super().__init__(
+            windows_per_episode=[spec.n_windows(s.length) for s in self.sources],
+            spec=spec,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            seed=seed,
+            rank=rank,
+            world_size=world_size,
+            shuffle_buffer=shuffle_buffer,
+        )
+
+    def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
+        for seg in plan.segments:
+            yield from self._segment_windows(seg, stats)
+
+    def _segment_windows(self, seg: Segment, stats: LoaderStats) -> Iterator[Window]:
+        src, spec = self.sources[seg.episode], self.spec
+        L = src.length
+        first_obs = max(0, seg.t_start - spec.T_o + 1)
+        last_obs = seg.t_stop - 1
+        last_needed = min(L - 1, seg.t_stop - 1 + spec.T_p - 1)
+        own_hi = L - 1 if seg.t_stop == spec.n_windows(L) else seg.t_stop - 1  # steps this slot counts
+        steps: dict[int, _Step] = {}
+        t = seg.t_start
+        chunks = iter_step_chunks(
+            src,
+            self.cameras,
+            decode=lambda i: first_obs <= i <= last_obs,
+            stop=last_needed + 1,
+            decode_batch=self.decode_batch,
+            skip_corrupt=self.skip_corrupt,
+            image_hw=self.image_hw,
+        )
+        for chunk in chunks:
+            for i, idx in enumerate(chunk.indices.tolist()):
+                if seg.t_start <= idx <= own_hi and chunk.errors[i] is not None:
+                    self._count(chunk.errors[i], idx, stats)
+                if idx >= first_obs:
+                    steps[idx] = _Step(
+                        meta_ok=bool(chunk.meta_ok[i]),
+                        images_ok=bool(chunk.images_ok[i]),
+                        images=chunk.images[i],
+                        joints=chunk.joints[i],
+                        action=chunk.action[i],
+                        camera_valid=chunk.camera_valid[i],
+                    )
+            read = int(chunk.indices[-1])
+            while t < seg.t_stop and min(L - 1, t + spec.T_p - 1) <= read:
+                window = self._window(seg.episode, t, L, steps)
+                if window is None:
+                    stats.dropped_windows += 1
+                else:
+                    yield window
+                t += 1
+                for old in [k for k in steps if k < t - spec.T_o + 1]:
+                    del steps[old]
+
+    def _window(self, episode: int, t: int, L: int, steps: dict[int, _Step]) -> Window | None:
+        obs_idx, act_idx = self.spec.obs_steps(t, L), self.spec.action_steps(t, L)
+        obs = [steps[i] for i in obs_idx]
+        act = [steps[i] for i in act_idx]
+        if not all(s.meta_ok and s.images_ok and s.images is not None for s in obs) or not all(s.meta_ok for s in act):
+            return None
+        return Window(
+            episode=episode,
+            t=t,
+            obs=[s.images for s in obs],
+            camera_valid=np.stack([s.camera_valid for s in obs]),
+            joints=np.stack([s.joints for s in obs]),
+            action=np.stack([s.action for s in act]),
+        )
+
+    @staticmethod
+    def _count(error: Exception, index: int, stats: LoaderStats) -> None:
+        if isinstance(error, CorruptShardError):
+            stats.missing_steps += 1
+            if index == error.first_missing:
+                stats.corrupt_shards += 1
+                stats.note(error)
+        elif isinstance(error, CorruptSampleError):
+            stats.corrupt_samples += 1
+            stats.note(error)
+
+
+class WindowLoader(DataLoader):
+    """DataLoader over a PlannedWindows dataset.
+
+    Batches come collated from the dataset (``batch_size=None``). Before the workers start, the
+    dataset gets the epoch: ``set_epoch(e)`` if called, else ``epoch_fn()`` (the DataModule passes the
+    trainer's epoch), else the number of previous iterations. Workers are not persistent, so every
+    epoch's workers see that epoch. The workers' counts are summed into ``stats`` when the epoch ends
+    (and logged when anything was corrupt); the ``_stats`` entry is removed from the batches.
+    """
+
+    def __init__(
+        self,
+        dataset: PlannedWindows,
+        *,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        epoch_fn: Callable[[], int] | None = None,
+        name: str = "train",
+    ) -> None:
+        super().__init__(
+            dataset, batch_size=None, num_workers=num_workers, pin_memory=pin_memory, persistent_workers=False
+        )
+        self._epoch_fn = epoch_fn
+        self._next_epoch: int | None = None
+        self._iterations = 0
+        self.name = name
+        self.stats = LoaderStats()
+        self.last_epoch: int | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self._next_epoch = int(epoch)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        if self._next_epoch is not None:
+            epoch = self._next_epoch
+        elif self._epoch_fn is not None:
+            epoch = int(self._epoch_fn())
+        else:
+            epoch = self._iterations
+        self._next_epoch, self._iterations, self.last_epoch = None, epoch + 1, epoch
+        self.dataset.set_epoch(epoch)
+        return self._batches(super().__iter__(), epoch)
+
+    def _batches(self, it: Iterator[dict[str, Any]], epoch: int) -> Iterator[dict[str, Any]]:
+        per_slot: dict[Any, dict[str, Any]] = {}
+        try:
+            for batch in it:
+                s = batch.pop("_stats", None)
+                if s is not None:
+                    per_slot[tuple(s.pop("slot"))] = s
+                yield batch
+        finally:
+            self.stats = LoaderStats.total(per_slot.values())
+            if self.stats.corrupt:
+                log.warning(
+                    "%s epoch %d: skipped %d corrupt sample(s) and %d corrupt shard(s) (%d step(s) lost), dropped %d "
+                    "window(s), repeated %d; first: %s",
+                    self.name,
+                    epoch,
+                    self.stats.corrupt_samples,
+                    self.stats.corrupt_shards,
+                    self.stats.missing_steps,
+                    self.stats.dropped_windows,
+                    self.stats.repeated_windows,
+                    self.stats.examples[:3],
+                )
