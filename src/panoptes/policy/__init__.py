@@ -1,0 +1,1 @@
+"""The whole-body visuomotor policy: tokens, diffusion transformer, normaliser, blink and jitter."""
