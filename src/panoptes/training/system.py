@@ -36,7 +36,7 @@ class PolicySystem(pl.LightningModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         out = self.policy.compute_loss(batch)
         bs = batch["action"].shape[0]
-        self.log("train/loss", out["loss"], prog_bar=True, batch_size=bs)
+        self.log("train/loss", out["loss"], prog_bar=True, on_step=True, on_epoch=True, batch_size=bs)
         return out["loss"]
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:

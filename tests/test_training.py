@@ -1,0 +1,115 @@
+"""A few real training steps end to end: shards -> windows -> policy -> Lightning -> MLflow -> checkpoint."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from panoptes.config import load_experiment
+from panoptes.data.synthetic import write_synthetic_dataset
+from panoptes.robot import get_robot
+from panoptes.training.checkpoint import CheckpointError, load_policy, read_checkpoint
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+CAMERAS = ["head_tip", "head_front", "head_back", "head_left", "head_right"]
+TINY = [
+    "encoder.name=tiny-cnn",
+    "encoder.weights=random",
+    "observation.variant=neck",
+    "policy.n_layers=1",
+    "policy.d_model=32",
+    "policy.n_heads=2",
+    "policy.d_ff=64",
+    "policy.image_dim=16",
+    "diffusion.inference_steps=2",
+    "data.batch_size=4",
+    "data.num_workers=0",
+    "train.max_epochs=10",
+    "train.max_steps=4",
+    "train.progress_bar=false",
+    "train.log_every_n_steps=1",
+    "optim.warmup_steps=1",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    write_synthetic_dataset(root, get_robot("robopanoptes"), n_episodes=4, steps=12, image_size=32, cameras=CAMERAS, seed=0, val_every=2)
+    return root
+
+
+def tiny_cfg(tmp_path, dataset, *extra):
+    overrides = [*TINY, f"data.path={dataset}", f"output_dir={tmp_path / 'runs'}", f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"]
+    return load_experiment(EXPERIMENTS / "sweep" / "whole_body.yaml", overrides + list(extra))
+
+
+@pytest.mark.parametrize("feature_cache", [False, True], ids=["images", "feature-cache"])
+def test_train_logs_to_mlflow_and_checkpoint_loads(tmp_path, dataset, feature_cache):
+    from mlflow.tracking import MlflowClient
+
+    from panoptes.training.fit import train
+
+    cfg = tiny_cfg(tmp_path, dataset, f"data.feature_cache={str(feature_cache).lower()}", f"data.cache_dir={tmp_path}/cache")
+    result = train(cfg)
+    assert result.steps == 4 and result.checkpoint.exists()
+    assert "val/loss" in result.metrics and "val/action_mse" in result.metrics
+    assert torch.isfinite(torch.tensor(result.metrics["val/loss"]))
+
+    # MLflow: a real sqlite store with the resolved config, metrics and the checkpoint path.
+    client = MlflowClient(tracking_uri=cfg.tracking.uri)
+    run = client.get_run(result.mlflow_run_id)
+    assert run.data.params["encoder.name"] == "tiny-cnn" and run.data.params["policy.T_p"] == "16"
+    assert "val/loss" in run.data.metrics and "train/loss_epoch" in run.data.metrics
+    assert run.data.tags["panoptes.checkpoint"] == str(result.checkpoint.resolve())
+    assert (result.run_dir / "config.yaml").exists()
+    assert json.loads((result.run_dir / "summary.json").read_text())["steps"] == 4
+
+    # The checkpoint loads with weights_only, carries config, stats and the EMA weights, and predicts.
+    ckpt = read_checkpoint(result.checkpoint)
+    assert ckpt["panoptes"]["cameras"] == CAMERAS[1:] and ckpt["panoptes"]["stats"]["joints"]["min"]
+    loaded = load_policy(result.checkpoint)
+    assert not loaded.policy.training
+    obs = {
+        "images": torch.zeros(1, 2, 4, 32, 32, 3, dtype=torch.uint8),
+        "camera_valid": torch.ones(1, 2, 4, dtype=torch.bool),
+        "joints": torch.zeros(1, 2, 9),
+    }
+    action = loaded.policy.predict_action(obs)
+    assert action.shape == (1, 16, 9) and torch.isfinite(action).all()
+
+
+def test_ema_weights_are_what_the_checkpoint_holds(tmp_path, dataset):
+    from panoptes.training.fit import train
+
+    result = train(tiny_cfg(tmp_path, dataset, "tracking.enabled=false", "train.max_steps=6", "optim.lr=0.05"))
+    ckpt = read_checkpoint(result.checkpoint)
+    # Lightning's EMA callback keeps the raw weights beside the averaged ones; they must differ.
+    raw = ckpt.get("current_model_state")
+    if raw is None:
+        pytest.skip("the checkpoint was written after training ended (average copied into the model)")
+    key = "policy.transformer.head.weight"
+    assert not torch.equal(raw[key], ckpt["state_dict"][key])
+
+
+def test_mismatched_camera_layout_is_refused(tmp_path, dataset):
+    import dataclasses
+
+    from panoptes.training.fit import train
+
+    result = train(tiny_cfg(tmp_path, dataset, "tracking.enabled=false", "train.max_steps=1"))
+    robot = get_robot("robopanoptes")
+    cams = list(robot.cameras)
+    cams[1] = dataclasses.replace(cams[1], position=(0.1, 0.0, 0.43))  # a camera moved
+    moved = dataclasses.replace(robot, cameras=tuple(cams))
+    with pytest.raises(CheckpointError, match="camera layout differ"):
+        load_policy(result.checkpoint, robot=moved)
+
+
+def test_missing_dataset_is_explained(tmp_path):
+    from panoptes.training.fit import train
+
+    cfg = tiny_cfg(tmp_path, tmp_path / "nowhere", "tracking.enabled=false")
+    with pytest.raises(FileNotFoundError, match="manifest.json"):
+        train(cfg)
