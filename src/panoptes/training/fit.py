@@ -62,7 +62,15 @@ def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | N
         tracking_uri=t.uri,
         tags={"panoptes.experiment": cfg.name, "panoptes.task": cfg.task, "panoptes.run_dir": str(run_dir), **(tags or {})},
         log_model=False,
+        artifact_location=artifact_location(t.uri),
     )
+
+
+def artifact_location(uri: str) -> str | None:
+    """Artifacts next to a sqlite store (``<db folder>/mlartifacts``), not in whatever folder we run from."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return (Path(uri.removeprefix("sqlite:///")).resolve().parent / "mlartifacts").as_uri()
 
 
 def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callbacks: list | None = None) -> TrainResult:
