@@ -9,11 +9,13 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an experiment: panoptes train --experiment FILE [key=value ...]")
     p.add_argument("--experiment", required=True, help="experiments/<task>/<variant>.yaml")
+    p.add_argument("--profile", action="append", default=[], help="a compute profile merged after base.yaml, e.g. experiments/cpu.yaml")
     p.add_argument("overrides", nargs="*", help="config overrides such as data.path=data/sweep train.max_steps=100")
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("describe", help="the model an experiment builds: parameters, memory tokens, action shape")
     d.add_argument("--experiment", required=True)
+    d.add_argument("--profile", action="append", default=[])
     d.add_argument("overrides", nargs="*")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=run_describe)
@@ -23,7 +25,7 @@ def run_train(args: argparse.Namespace) -> int:
     from panoptes.config import load_experiment
     from panoptes.training.fit import train
 
-    cfg = load_experiment(args.experiment, args.overrides)
+    cfg = load_experiment(args.experiment, args.overrides, profiles=args.profile)
     result = train(cfg)
     print(f"checkpoint: {result.checkpoint}")
     print(f"run dir:    {result.run_dir}")
@@ -67,7 +69,7 @@ def describe(cfg) -> dict:
 def run_describe(args: argparse.Namespace) -> int:
     from panoptes.config import load_experiment
 
-    info = describe(load_experiment(args.experiment, args.overrides))
+    info = describe(load_experiment(args.experiment, args.overrides, profiles=args.profile))
     if args.json:
         print(json.dumps(info, indent=1))
     else:
