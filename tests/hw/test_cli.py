@@ -1,0 +1,93 @@
+"""The CLI as a user drives it: `panoptes teleop record` in a subprocess whose terminal is a
+pseudo-terminal we type keys into, against emulated arms and fake cameras."""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from panoptes.data.writer import read_manifest
+from panoptes_hw.cli import register_commands
+from panoptes_hw.dynamixel import Reg, identity_calibration
+from panoptes_hw.emulator import ServoChain
+
+
+def test_entry_point_object_registers_the_commands():
+    import argparse
+
+    for call in (register_commands, register_commands.register):  # both ways the contract allows
+        parser = argparse.ArgumentParser()
+        call(parser.add_subparsers(dest="command"))
+        args = parser.parse_args(["teleop", "record", "--config", "x.yaml", "--set", "follower.port=/dev/pts/9"])
+        assert args.func.__name__ == "cmd_teleop_record" and args.set == ["follower.port=/dev/pts/9"]
+        assert (
+            parser.parse_args(["rollout", "--checkpoint", "c.ckpt", "--config", "x.yaml"]).func.__name__
+            == "cmd_rollout"
+        )
+        assert parser.parse_args(["teleop", "cameras", "status", "--config", "x.yaml"]).seconds == 5.0
+        assert parser.parse_args(["hw", "bench", "--skip", "cameras"]).skip == ["cameras"]
+
+
+def _read_until(fd: int, needle: str, timeout_s: float = 30.0) -> str:
+    text, deadline = "", time.monotonic() + timeout_s
+    while needle not in text:
+        assert time.monotonic() < deadline, f"never saw {needle!r} in:\n{text[-3000:]}"
+        ready, _, _ = select.select([fd], [], [], 0.1)
+        if ready:
+            try:
+                text += os.read(fd, 65536).decode(errors="replace")
+            except OSError:
+                break
+    return text
+
+
+def test_teleop_record_from_the_keyboard(robot, tmp_path):
+    cal = {}
+    for arm in ("leader", "follower"):
+        cal[arm] = identity_calibration(
+            arm=arm, model="XC330-M288-T", ticks_per_turn=4096, servo_ids=range(9), joint_names=robot.joint_names
+        ).save(tmp_path / f"{arm}.json")
+    with ServoChain() as leader, ServoChain() as follower:
+        leader.hand_motion = lambda t: [2048 + 100 * math.sin(t + k) for k in range(9)]
+        cfg = {
+            "follower": {"port": follower.port, "calibration": "follower.json", "approach_velocity": 4.0},
+            "leader": {"name": "leader", "port": leader.port, "calibration": "leader.json"},
+            "cameras": {
+                "devices": [
+                    {"name": n, "source": "fake", "width": 32, "height": 24} for n in ("head_tip", "head_front")
+                ]
+            },
+            "teleop": {"output": str(tmp_path / "demos")},
+        }
+        (tmp_path / "hw.yaml").write_text(yaml.safe_dump(cfg))
+        master, slave = os.openpty()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "panoptes.cli.main", "teleop", "record", "--config", str(tmp_path / "hw.yaml")],
+            stdin=slave, stdout=slave, stderr=slave, close_fds=True,
+        )  # fmt: skip
+        os.close(slave)
+        try:
+            _read_until(master, "moving the follower")
+            _read_until(master, "IDLE")
+            os.write(master, b"s")
+            _read_until(master, "RECORDING ep000000 12 steps")
+            os.write(master, b"e")
+            out = _read_until(master, "saved ep000000")
+            os.write(master, b"q")
+            out += _read_until(master, "saved 1 episode(s)")
+            assert proc.wait(timeout=20) == 0, out[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+        assert all(follower.read_register(i, Reg.TORQUE_ENABLE) == 0 for i in range(9))
+    manifest = read_manifest(tmp_path / "demos")
+    assert manifest["n_episodes"] == 1 and manifest["episodes"][0]["length"] >= 12
+    assert Path(cal["leader"]).exists()
