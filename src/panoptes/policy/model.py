@@ -13,6 +13,7 @@ when ``.training``); ``predict_action`` samples with the configured diffusers sc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -231,11 +232,37 @@ class WholeBodyPolicy(nn.Module):
     ) -> torch.Tensor:
         """-> (B, T_p, J) joint targets in model radians. No blink, no jitter. ``obs`` may carry
         precomputed ``features`` (B, T_o, N, F) instead of ``images`` (see ``image_features``)."""
+        n_steps = self.inference_steps(num_inference_steps)  # checked before any encoding
+        memory, mask = self.observation_memory(obs)
+        return self.sample_actions(memory, mask, num_inference_steps=n_steps, generator=generator)
+
+    def inference_steps(self, num_inference_steps: int | None = None) -> int:
+        """The DDIM/DDPM step count to sample with: the config's unless given; must be in [1, train_steps]."""
         n_steps = self.cfg.diffusion.inference_steps if num_inference_steps is None else num_inference_steps
         if not 1 <= n_steps <= self.cfg.diffusion.train_steps:
             raise ValueError(f"num_inference_steps must be in [1, {self.cfg.diffusion.train_steps}], got {n_steps}")
-        inputs = self.observation_inputs(obs, train=False)
-        memory, mask = self.condition(inputs)  # built once, reused by every denoising step
+        return n_steps
+
+    def observation_memory(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference memory (B, T_o + T_o * N, d) and key-padding mask from an observation (no blink,
+        no jitter); what ``sample_actions`` conditions on. ``obs`` may carry ``features`` or ``images``."""
+        return self.condition(self.observation_inputs(obs, train=False))
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        memory: torch.Tensor,
+        mask: torch.Tensor,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        denoise: Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """The denoising loop: memory (B, L, d) and mask (B, L) -> (B, T_p, J) model radians.
+
+        ``denoise`` replaces ``self.denoise`` for each network evaluation (same signature; an inference
+        engine passes a compiled, autocast or CUDA-graph version); its output is used as float32."""
+        n_steps = self.inference_steps(num_inference_steps)
+        denoise = self.denoise if denoise is None else denoise
         B, device = memory.shape[0], memory.device
         # A scheduler per call: set_timesteps mutates it, and inference may run beside training/validation.
         scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
@@ -244,7 +271,7 @@ class WholeBodyPolicy(nn.Module):
         noise_device = generator.device if generator is not None else device  # draw where the generator lives
         sample = torch.randn(shape, generator=generator, device=noise_device).to(device)
         for t in scheduler.timesteps:
-            prediction = self.denoise(sample, t.expand(B), memory, mask)
+            prediction = denoise(sample, t.expand(B), memory, mask).float()
             sample = scheduler.step(prediction, t, sample, generator=generator).prev_sample
         return self.normalizer.unnormalize("action", sample)
 

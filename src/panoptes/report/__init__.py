@@ -1,0 +1,1 @@
+"""Reports: evaluation results from MLflow as Markdown tables and bar charts."""

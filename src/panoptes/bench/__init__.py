@@ -1,0 +1,1 @@
+"""Benchmarks behind ``panoptes bench``: each module measures one part against its naive baseline."""

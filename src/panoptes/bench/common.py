@@ -1,0 +1,285 @@
+"""What every benchmark shares: the figure format, timing with repeats, the machine, isolation.
+
+A figure is one JSON line on stdout::
+
+    {"bench": "inference", "figure": "chunk_s", "variant": "engine", "unit": "s", "median": 1.9,
+     "q1": 1.8, "q3": 2.1, "min": 1.7, "max": 2.4, "repeats": 5, "machine": {...}, "threads": 2,
+     "config": {...}, "ratio": {...}, "target": {...}}
+
+``median`` with the interquartile range (``q1``, ``q3``) and ``min``/``max`` over ``repeats``;
+``ratio`` compares it with the naive baseline measured in the same run (and with a published
+reference where there is one); ``target`` says what the issue asks and whether it is met. Progress goes
+to stderr, so stdout stays machine-readable.
+
+Machines shared with other work are noisy: variants are timed **interleaved** (A, B, A, B, ...) so a
+slow spell hits all of them alike, and ratios of medians are what to compare across machines.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+
+def log(message: str) -> None:
+    print(f"[bench] {message}", file=sys.stderr, flush=True)
+
+
+# ---- the machine --------------------------------------------------------------------------------------
+
+
+@cache
+def _cpuinfo() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return f.read()
+    except OSError:
+        return ""
+
+
+def machine() -> dict[str, Any]:
+    """CPU model, cores, AMX, accelerator and library versions (what a figure depends on)."""
+    import torch
+
+    model = next(
+        (line.split(":", 1)[1].strip() for line in _cpuinfo().splitlines() if line.startswith("model name")), ""
+    )
+    info: dict[str, Any] = {
+        "cpu": model or platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "amx_bf16": " amx_bf16" in _cpuinfo(),
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+    }
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def set_threads(n: int | None) -> None:
+    import torch
+
+    if n is not None:
+        torch.set_num_threads(n)
+
+
+# ---- statistics and figures -----------------------------------------------------------------------------
+
+
+def summarize(samples: Sequence[float]) -> dict[str, float | int]:
+    """Median, quartiles, min, max and count of ``samples``."""
+    if not samples:
+        raise ValueError("no samples to summarize")
+    x = np.asarray(samples, dtype=float)
+    q1, med, q3 = np.percentile(x, [25, 50, 75])
+    return {
+        "median": float(med),
+        "q1": float(q1),
+        "q3": float(q3),
+        "min": float(x.min()),
+        "max": float(x.max()),
+        "repeats": len(x),
+    }
+
+
+@dataclass(kw_only=True)
+class Figure:
+    bench: str
+    figure: str
+    unit: str
+    samples: Sequence[float]
+    variant: str | None = None
+    config: dict[str, Any] | None = None
+    ratio: dict[str, float] | None = None
+    target: dict[str, Any] | None = None
+    extra: dict[str, Any] | None = None
+
+    @property
+    def median(self) -> float:
+        return float(statistics.median(self.samples))
+
+    def record(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"bench": self.bench, "figure": self.figure}
+        if self.variant is not None:
+            out["variant"] = self.variant
+        out["unit"] = self.unit
+        out.update({k: _round(v) for k, v in summarize(self.samples).items()})
+        out["machine"] = machine()
+        out["threads"] = threads()
+        out["config"] = self.config or {}
+        for key in ("ratio", "target", "extra"):
+            value = getattr(self, key)
+            if value:
+                out[key] = {k: _round(v) for k, v in value.items()}
+        return out
+
+
+def _round(v: Any) -> Any:
+    if isinstance(v, float):
+        return float(f"{v:.5g}")
+    return v
+
+
+def emit(figure: Figure, out=None) -> dict[str, Any]:
+    """Print one JSON line for ``figure`` (stdout by default) and return the record."""
+    record = figure.record()
+    print(json.dumps(record), file=out or sys.stdout, flush=True)
+    return record
+
+
+def target(limit: float, value: float, *, at_most: bool = True, what: str = "") -> dict[str, Any]:
+    """``{"what", "limit", "met"}``: ``value <= limit`` (or ``>=`` with ``at_most=False``)."""
+    met = value <= limit if at_most else value >= limit
+    return {"what": what, ("max" if at_most else "min"): limit, "met": bool(met)}
+
+
+# ---- timing -----------------------------------------------------------------------------------------------
+
+
+def interleaved(variants: dict[str, Callable[[int], Any]], repeats: int, warmup: int = 1) -> dict[str, list[float]]:
+    """Time each variant ``repeats`` times, round-robin (A, B, A, B, ...); ``fn(i)`` gets the repeat
+    index (so variants can be fed the same input at the same repeat). Warm-up calls are not timed."""
+    for i in range(warmup):
+        for fn in variants.values():
+            fn(-1 - i)
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for i in range(repeats):
+        for name, fn in variants.items():
+            start = time.perf_counter()
+            fn(i)
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (``VmHWM``: reset by exec, unlike ``ru_maxrss``, which a
+    spawned process inherits from its parent)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    kids = [int(c) for c in f.read().split()]
+                out += kids
+                todo += kids
+        except OSError:
+            continue
+    return out
+
+
+def _pss_mb(pid: int) -> float:
+    """Proportional set size: shared pages split between the processes that share them."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+class MemorySampler:
+    """Samples the PSS of this process and all its descendants (DataLoader workers) every ``period_s``
+    in a thread; ``peak_mb`` is the largest total seen."""
+
+    def __init__(self, period_s: float = 0.2) -> None:
+        import threading
+
+        self.period_s = period_s
+        self.peak_mb = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-memory", daemon=True)
+
+    def _run(self) -> None:
+        me = os.getpid()
+        while not self._stop.is_set():
+            total = sum(_pss_mb(p) for p in [me, *_descendants(me)])
+            self.peak_mb = max(self.peak_mb, total)
+            self._stop.wait(self.period_s)
+
+    def __enter__(self) -> MemorySampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+# ---- isolation ----------------------------------------------------------------------------------------------
+
+
+def _isolated_main(queue, fn, kwargs, n_threads) -> None:
+    try:
+        set_threads(n_threads)
+        with MemorySampler() as sampler:
+            result = dict(fn(**kwargs) or {})
+        result.setdefault("peak_rss_mb", peak_rss_mb())
+        result.setdefault("peak_total_pss_mb", sampler.peak_mb)
+        queue.put(("ok", result))
+    except BaseException:
+        queue.put(("error", traceback.format_exc()))
+
+
+def isolated(fn: Callable[..., dict[str, Any]], timeout_s: float = 3600, **kwargs: Any) -> dict[str, Any]:
+    """Run ``fn(**kwargs)`` in a fresh (spawned) process and return its dict, with the process's own
+    ``peak_rss_mb`` (its own high-water mark) and ``peak_total_pss_mb`` (sampled, with its child
+    processes) added: the memory of one variant, not of everything the bench did before it.
+    ``fn`` must be a module-level function; its arguments and result must pickle."""
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_isolated_main, args=(queue, fn, kwargs, threads()))
+    proc.start()
+    try:
+        status, payload = queue.get(timeout=timeout_s)
+    except Exception as e:
+        proc.kill()
+        raise RuntimeError(f"{fn.__qualname__} did not finish in {timeout_s:.0f} s in its benchmark process") from e
+    proc.join()
+    if status != "ok":
+        raise RuntimeError(f"{fn.__qualname__} failed in its benchmark process:\n{payload}")
+    return payload
+
+
+def measured(fn: Callable[..., dict[str, Any]], *, isolate: bool = True, **kwargs: Any) -> dict[str, Any]:
+    """``isolated(fn, **kwargs)``, or (``isolate=False``: smoke tests) ``fn`` in this process, whose
+    peak memory then includes whatever ran before (the figures say ``"isolated": false``)."""
+    if isolate:
+        return {**isolated(fn, **kwargs), "isolated": True}
+    with MemorySampler() as sampler:
+        result = dict(fn(**kwargs) or {})
+    return {**result, "peak_rss_mb": peak_rss_mb(), "peak_total_pss_mb": sampler.peak_mb, "isolated": False}

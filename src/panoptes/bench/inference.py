@@ -1,0 +1,224 @@
+"""``panoptes bench inference``: raw frames to an action chunk.
+
+The engine (``panoptes.runtime.inference``: rolling feature cache, one encoder batch of the newest
+step's cameras, bf16 autocast where it pays, optional torch.compile) against the naive path measured
+in the same run (``--baseline``): ``WholeBodyPolicy.predict_action`` on the raw frames, which
+re-encodes all T_o x N_cam images in fp32 at every call, with no cache (and, like all our inference,
+no colour jitter). Both see the same stream of observations (one new step per call, as a runner
+delivers them) and the same generator seed per call, so the action difference bf16 costs is
+reported too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from statistics import median
+from typing import Any
+
+from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
+from panoptes.bench.setup import (
+    REFERENCE,
+    ObservationStream,
+    as_tensors,
+    bench_config,
+    build_policy,
+    config_summary,
+    is_cpu_profile,
+    is_paper_config,
+)
+
+PAPER_TARGET_S = 2.3  # issue 5: paper configuration on this CPU, >= 4x faster than the 9.2 s reference
+CPU_TARGET_S = 0.1  # issue 5: the cpu experiment, so a 10 Hz loop is possible on 2 cores
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"], help="engine precision")
+    p.add_argument("--ddim-steps", type=int, default=None, help="denoising steps (default: the experiment's)")
+    p.add_argument(
+        "--compile", action="store_true", help="add a variant with torch.compile (encoder and denoising step)"
+    )
+    p.add_argument("--frame-size", default=None, help="raw frame HxW (default: the encoder's input, e.g. 224x224)")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--memory", action="store_true", help="also peak RSS of each path, each in its own process")
+    p.add_argument("--no-isolate", dest="isolate", action="store_false", help="memory probes in this process (tests)")
+
+
+def run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    import torch
+
+    from panoptes.runtime.inference import InferenceConfig, InferenceEngine
+
+    cfg = bench_config(args.experiment, args.overrides, args.weights)
+    policy, robot = build_policy(cfg)
+    S = policy.encoder.spec.input_size
+    frame_hw = _parse_hw(args.frame_size) if args.frame_size else (S, S)
+    engines = {
+        "engine": InferenceEngine(
+            policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps)
+        )
+    }
+    if args.compile:
+        engines["engine-compiled"] = InferenceEngine(
+            policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps, compile=True)
+        )
+    n_steps = engines["engine"].num_inference_steps
+    stream = ObservationStream(robot, policy.n_cameras, policy.T_o, frame_hw, args.repeats + 2, B=args.batch)
+    config = config_summary(
+        cfg, frame_hw=list(frame_hw), batch=args.batch, ddim_steps=n_steps, jitter_at_inference=False
+    )
+    outputs: dict[str, dict[int, torch.Tensor]] = {}
+
+    def engine_call(name: str, engine: InferenceEngine):
+        def call(i: int) -> None:  # call i sees the window ending at step i + 1: one new step per call
+            out = engine.predict_action(stream.obs(i + 1), generator=torch.Generator().manual_seed(i))
+            outputs.setdefault(name, {})[i] = out
+
+        return call
+
+    def baseline_call(i: int) -> None:
+        obs = as_tensors(stream.obs(i + 1))
+        out = policy.predict_action(obs, num_inference_steps=n_steps, generator=torch.Generator().manual_seed(i))
+        outputs.setdefault("baseline", {})[i] = out
+
+    variants = {name: engine_call(name, e) for name, e in engines.items()}
+    if args.baseline:
+        variants["baseline"] = baseline_call
+    log(
+        f"inference: {cfg.name}, {policy.n_cameras} cameras at {frame_hw}, {args.repeats} repeats, variants {list(variants)}"
+    )
+    first: dict[str, float] = {}
+    for name, fn in variants.items():  # the first call: lazy initialisation, compilation, the padded first step
+        start = time.perf_counter()
+        fn(-1)
+        first[name] = time.perf_counter() - start
+        log(f"  first call of {name}: {first[name]:.2f} s")
+    encoded_before = {}
+    for name, e in engines.items():
+        e.stats.encode_s.clear()
+        e.stats.denoise_s.clear()
+        encoded_before[name] = e.stats.images_encoded
+    times = interleaved(variants, args.repeats, warmup=0)
+
+    records = []
+    for name, engine in engines.items():
+        med = median(times[name])
+        ratio: dict[str, float] = {}
+        extra: dict[str, Any] = {
+            "first_call_s": first[name],
+            "rate_hz": 1.0 / med,
+            "images_encoded_per_call": (engine.stats.images_encoded - encoded_before[name]) / args.repeats,
+            "encode_s": median(engine.stats.encode_s),
+            "denoise_s": median(engine.stats.denoise_s),
+            "denoise_per_step_s": median(engine.stats.denoise_s) / n_steps,
+        }
+        if args.baseline:
+            ratio["speedup_vs_baseline"] = median(times["baseline"]) / med
+            diffs = [(outputs[name][i] - outputs["baseline"][i]).abs().max().item() for i in range(args.repeats)]
+            extra["max_action_diff_rad"] = max(diffs)
+        tgt = None
+        if is_paper_config(cfg) and args.batch == 1:
+            ratio["speedup_vs_reference_9.2s"] = REFERENCE.chunk_s / med
+            tgt = target(
+                PAPER_TARGET_S, med, what="paper configuration, one chunk on this CPU (>= 4x the 9.2 s reference)"
+            )
+        elif is_cpu_profile(cfg) and args.batch == 1:
+            tgt = target(CPU_TARGET_S, med, what="cpu experiment, one chunk on 2 cores (a 10 Hz loop)")
+        fig = Figure(
+            bench="inference",
+            figure="chunk_s",
+            variant=name,
+            unit="s",
+            samples=times[name],
+            config={**config, "engine": engine.describe()},
+            ratio=ratio,
+            target=tgt,
+            extra=extra,
+        )
+        records.append(emit(fig))
+    if args.baseline:
+        base_extra = {
+            "first_call_s": first["baseline"],
+            "images_encoded_per_call": policy.T_o * policy.n_cameras * args.batch,
+        }
+        if is_paper_config(cfg) and args.batch == 1:
+            base_extra["reference_chunk_s"] = REFERENCE.chunk_s
+            base_extra["baseline_vs_reference"] = REFERENCE.chunk_s / median(times["baseline"])
+        naive = "naive: WholeBodyPolicy.predict_action on raw frames; re-encodes every frame, fp32, no cache, no jitter"
+        fig = Figure(
+            bench="inference",
+            figure="chunk_s",
+            variant="baseline",
+            unit="s",
+            samples=times["baseline"],
+            config={**config, "engine": naive},
+            extra=base_extra,
+        )
+        records.append(emit(fig))
+    if args.memory:
+        records += memory_figures(args, config)
+    return records
+
+
+def memory_figures(args: argparse.Namespace, config: dict[str, Any]) -> list[dict[str, Any]]:
+    """Peak RSS of each path in its own process (model build plus a few calls)."""
+    records = []
+    paths = ["engine", "baseline"] if args.baseline else ["engine"]
+    for path in paths:
+        log(f"inference memory: {path} in its own process")
+        out = measured(
+            _memory_probe,
+            isolate=args.isolate,
+            experiment=args.experiment,
+            overrides=list(args.overrides),
+            weights=args.weights,
+            path=path,
+            precision=args.precision,
+            frame_size=args.frame_size,
+        )
+        cfg = bench_config(args.experiment, args.overrides, args.weights)
+        extra = {"reference_peak_mb": REFERENCE.inference_peak_gb * 1024} if is_paper_config(cfg) else None
+        records.append(
+            emit(
+                Figure(
+                    bench="inference",
+                    figure="peak_rss_mb",
+                    variant=path,
+                    unit="MB",
+                    samples=[out["peak_rss_mb"]],
+                    config=config,
+                    extra=extra,
+                )
+            )
+        )
+    return records
+
+
+def _memory_probe(
+    experiment: str, overrides: list[str], weights: str, path: str, precision: str, frame_size: str | None
+) -> dict[str, Any]:
+    import torch
+
+    from panoptes.runtime.inference import InferenceConfig, InferenceEngine
+
+    cfg = bench_config(experiment, overrides, weights)
+    policy, robot = build_policy(cfg)
+    S = policy.encoder.spec.input_size
+    hw = _parse_hw(frame_size) if frame_size else (S, S)
+    stream = ObservationStream(robot, policy.n_cameras, policy.T_o, hw, 4)
+    engine = InferenceEngine(policy, InferenceConfig(precision=precision))
+    for k in range(1, 4):
+        if path == "engine":
+            engine.predict_action(stream.obs(k))
+        else:
+            with torch.no_grad():
+                policy.predict_action(as_tensors(stream.obs(k)))
+    return {}
+
+
+def _parse_hw(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--frame-size must look like 480x640 (HxW), got {text!r}") from None
+    return h, w

@@ -1,0 +1,92 @@
+"""``panoptes bench inference|train|data|sim|fk|all``: benchmarks that print one JSON line per figure.
+
+Each figure carries its median and spread over ``--repeats``, the machine, the threads and the
+configuration; ``--baseline`` adds the naive path, measured in the same run, and the ratio to it.
+``all`` runs the standard set (what ``make bench`` runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+PAPER = "experiments/sweep/whole_body.yaml"
+CPU = "experiments/sweep/cpu.yaml"
+
+# name -> (module, help, default experiment, default repeats)
+BENCHES = {
+    "inference": ("panoptes.bench.inference", "raw frames to an action chunk: engine vs naive path", PAPER, 5),
+    "train": (
+        "panoptes.bench.train",
+        "training samples/s and peak memory, with and without the feature cache",
+        PAPER,
+        3,
+    ),
+    "data": ("panoptes.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
+    "sim": ("panoptes.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
+    "fk": ("panoptes.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    bench = sub.add_parser("bench", help="benchmarks: one JSON line per figure (see README, Benchmarks)")
+    kinds = bench.add_subparsers(dest="bench_command", metavar="BENCH")
+    kinds.required = True
+    for name, (module, help_text, experiment, repeats) in BENCHES.items():
+        p = kinds.add_parser(name, help=help_text)
+        _common(p, experiment, repeats)
+        importlib.import_module(module).add_arguments(p)
+        p.set_defaults(func=_runner(module))
+    a = kinds.add_parser("all", help="the standard set: every bench, paper and cpu configurations, with baselines")
+    a.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run, not figures to quote)")
+    a.add_argument("--threads", type=int, default=None)
+    a.set_defaults(func=run_all)
+
+
+def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
+    p.add_argument("--experiment", default=experiment, help=f"experiment file (default {experiment})")
+    p.add_argument("--baseline", action="store_true", help="also measure the naive path in the same run")
+    p.add_argument("--repeats", type=int, default=repeats, help=f"timed repeats per variant (default {repeats})")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--weights", default="random", help="encoder.weights (default random: speed does not depend on them)"
+    )
+    p.add_argument("overrides", nargs="*", help="config overrides such as diffusion.inference_steps=8")
+
+
+def _runner(module: str):
+    def run(args: argparse.Namespace) -> int:
+        from panoptes.bench.common import set_threads
+
+        if args.repeats < 1:
+            raise SystemExit(f"--repeats must be >= 1, got {args.repeats}")
+        set_threads(args.threads)
+        importlib.import_module(module).run(args)
+        return 0
+
+    return run
+
+
+def standard_set(quick: bool = False) -> list[list[str]]:
+    """The argument lists ``bench all`` runs, in order (also what the README table quotes)."""
+    r = lambda n: ["--repeats", "2" if quick else str(n)]  # noqa: E731
+    return [
+        ["inference", "--experiment", PAPER, "--baseline", "--memory", *r(5)],
+        ["inference", "--experiment", CPU, "--baseline", *r(20)],
+        ["train", "--experiment", PAPER, "--baseline", "--ema-compare", "--batch-size", "2", *r(3)],
+        ["train", "--experiment", CPU, "--baseline", "--jitter-variants", "4", *r(5)],
+        ["data", "--baseline", "--memory", *r(3)],
+        ["fk", "--baseline", *r(20)],
+        ["sim", "--experiment", CPU, *r(5)],
+    ]
+
+
+def run_all(args: argparse.Namespace) -> int:
+    from panoptes.cli.main import build_parser
+
+    parser = build_parser()
+    threads = ["--threads", str(args.threads)] if args.threads else []
+    for argv in standard_set(args.quick):
+        ns = parser.parse_args(["bench", *argv[:1], *threads, *argv[1:]])
+        ns.func(ns)
+    return 0

@@ -1,0 +1,22 @@
+"""``panoptes report``: MLflow evaluation runs -> Markdown table + bar-chart PNG."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("report", help="table and bar chart of evaluation results from MLflow")
+    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
+    p.add_argument("--experiment", default="panoptes-eval")
+    p.add_argument("--out", default="outputs/report")
+    p.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from panoptes.report.render import write_report
+
+    written = write_report(args.mlflow_uri, args.experiment, args.out)
+    for what, path in written.items():
+        print(f"{what}: {path}")
+    return 0

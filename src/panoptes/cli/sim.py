@@ -1,0 +1,88 @@
+"""``panoptes sim collect`` and ``panoptes sim eval``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import yaml
+
+
+def register(subparsers) -> None:
+    sim = subparsers.add_parser("sim", help="simulated RoboPanoptes: collect demonstrations, evaluate policies")
+    sub = sim.add_subparsers(dest="sim_command", required=True)
+
+    c = sub.add_parser("collect", help="scripted-expert demonstrations, written as shards")
+    c.add_argument("--task", default="sweep", help="task name (see `panoptes.catalogue.tasks`)")
+    c.add_argument("--episodes", type=int, default=10)
+    c.add_argument("--out", required=True, help="dataset folder (appended to when it exists)")
+    c.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
+    c.add_argument("--size", type=int, default=96, help="render side in pixels (square)")
+    c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="task option, e.g. n_blocks=8")
+    c.add_argument("--min-score", type=float, default=None, help="discard expert episodes scoring below this")
+    c.add_argument("--workers", type=int, default=1, help="processes simulating episodes (one per core)")
+    c.add_argument("--no-progress", action="store_true")
+    c.set_defaults(func=_collect)
+
+    e = sub.add_parser("eval", help="closed-loop rollouts of a policy under a scenario")
+    e.add_argument(
+        "--checkpoint", required=True, help="checkpoint path, or `expert` / `do-nothing` for the reference rows"
+    )
+    e.add_argument("--task", default="sweep")
+    e.add_argument("--scenario", default="nominal", help="nominal, camera-dropout, camera-latency, unseen-colours, ...")
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seed", type=int, default=100_000)
+    e.add_argument("--size", type=int, default=96)
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="task option")
+    e.add_argument("--out", default="outputs/eval", help="folder for result JSON and contact sheets")
+    e.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
+    e.add_argument("--experiment", default="panoptes-eval")
+    e.add_argument("--variant", default=None, help="row label in reports (default: the checkpoint's experiment name)")
+    e.add_argument("--T-a", dest="T_a", type=int, default=None, help="executed actions per chunk")
+    e.add_argument("--async", dest="asynchronous", action="store_true", help="inference beside execution")
+    e.add_argument("--no-sheets", action="store_true")
+    e.set_defaults(func=_eval)
+
+
+def parse_sets(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE, e.g. n_blocks=8")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from panoptes.sim.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        task=args.task, episodes=args.episodes, out=args.out, seed=args.seed, width=args.size, height=args.size,
+        task_overrides=parse_sets(args.set), min_score=args.min_score, progress=not args.no_progress,
+        workers=args.workers,
+    )  # fmt: skip
+    s = collect(cfg)
+    what = "interrupted: kept" if s.interrupted else "wrote"
+    print(
+        f"{what} {s.committed} episode(s), {s.steps} steps, to {args.out}; discarded {s.discarded}; "
+        f"expert score {sum(s.scores) / max(len(s.scores), 1):.3f}; {s.episodes_per_minute:.1f} episodes/min"
+    )
+    return 130 if s.interrupted else 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from panoptes.sim.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(
+        task=args.task, scenario=args.scenario, episodes=args.episodes, seed=args.seed, width=args.size,
+        height=args.size, task_overrides=parse_sets(args.set), out_dir=args.out, mlflow_uri=args.mlflow_uri,
+        experiment=args.experiment, variant=args.variant, T_a=args.T_a, asynchronous=args.asynchronous,
+        sheets=not args.no_sheets,
+    )  # fmt: skip
+    r = evaluate(args.checkpoint, cfg)
+    json.dump({k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")},
+              sys.stdout, indent=1)  # fmt: skip
+    print()
+    return 0

@@ -1,0 +1,128 @@
+"""``make demo``: the main job on the embedded default robot, the simulator.
+
+Collect scripted-expert sweep demonstrations -> train the ``cpu`` whole-body experiment (frozen
+EfficientNet-Lite0 features, cached once) -> evaluate the checkpoint closed-loop on the nominal and
+camera-dropout scenarios beside the expert and do-nothing reference rows -> print the table and where
+the MLflow runs and the checkpoint are.
+
+Every stage's size can be changed from the command line (``python -m panoptes.demo --help``); the
+defaults are what the README's measured figures used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cpu.yaml"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m panoptes.demo", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="sweep-easy", help="sim task for collection and evaluation")
+    p.add_argument("--episodes", type=int, default=24, help="demonstrations to collect")
+    p.add_argument("--eval-episodes", type=int, default=5, help="rollouts per scenario and row")
+    p.add_argument("--size", type=int, default=96, help="render side in pixels")
+    p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--experiment", default=str(EXPERIMENT))
+    p.add_argument("--data", default="data/demo-sweep")
+    p.add_argument("--out", default="outputs/demo")
+    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
+    p.add_argument("--scenarios", nargs="+", default=["nominal", "camera-dropout"])
+    p.add_argument("overrides", nargs="*", help="training overrides, e.g. train.max_epochs=10")
+    return p.parse_args(argv)
+
+
+def stage(name: str) -> float:
+    print(f"\n=== {name} " + "=" * max(0, 70 - len(name)), flush=True)
+    return time.perf_counter()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from panoptes.config import load_experiment
+    from panoptes.data.writer import read_manifest
+    from panoptes.sim.collect import CollectConfig, collect
+    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig, evaluate
+    from panoptes.training.fit import train
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    t = stage(f"1/3 collect {args.episodes} expert demonstrations ({args.task}, {args.size}x{args.size})")
+    have = read_manifest(args.data)["n_episodes"] if (Path(args.data) / "manifest.json").exists() else 0
+    if have < args.episodes:
+        summary = collect(
+            CollectConfig(task=args.task, episodes=args.episodes - have, out=args.data, seed=have,
+                          width=args.size, height=args.size, workers=args.workers)
+        )  # fmt: skip
+        if summary.interrupted:
+            print("interrupted during collection; the completed episodes are kept", file=sys.stderr)
+            return 130
+        print(f"collected {summary.committed} episodes, {summary.episodes_per_minute:.1f} episodes/min")
+    else:
+        print(f"{args.data} already holds {have} episodes; reusing them")
+    timings["collect_s"] = time.perf_counter() - t
+
+    t = stage("2/3 train the cpu whole-body experiment")
+    cfg = load_experiment(
+        args.experiment,
+        [f"task={args.task}", f"data.path={args.data}", f"tracking.uri={args.mlflow_uri}",
+         "tracking.experiment=panoptes-demo", *args.overrides],
+    )  # fmt: skip
+    result = train(cfg)
+    timings["train_s"] = time.perf_counter() - t
+    print(f"checkpoint: {result.checkpoint}  ({result.steps} steps, {result.metrics.get('train/steps_per_s', 0):.2f} steps/s)")
+
+    t = stage("3/3 evaluate closed-loop: policy, expert (upper bound), do-nothing (lower bound)")
+    rows = []
+    for scenario in args.scenarios:
+        for spec, label in ((str(result.checkpoint), cfg.name), (EXPERT, EXPERT), (DO_NOTHING, DO_NOTHING)):
+            r = evaluate(
+                spec,
+                EvalConfig(task=args.task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
+                           height=args.size, out_dir=str(Path(args.out) / "eval"), mlflow_uri=args.mlflow_uri,
+                           experiment="panoptes-demo-eval", variant=label),
+            )  # fmt: skip
+            rows.append(r)
+            print(f"  {scenario:<16} {label:<12} score {r['score_mean']:.3f} ± {r['score_std']:.3f}")
+    timings["eval_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t_start
+
+    print_table(rows, args.scenarios)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "timings": timings,
+        "checkpoint": str(result.checkpoint),
+        "mlflow": {"uri": args.mlflow_uri, "train_run": result.mlflow_run_id, "experiments": ["panoptes-demo", "panoptes-demo-eval"]},
+        "results": [{k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")} for r in rows],
+        "train_metrics": result.metrics,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"\ncheckpoint:   {result.checkpoint}")
+    print(f"MLflow:       {args.mlflow_uri}, experiments 'panoptes-demo' (training run {result.mlflow_run_id}) and 'panoptes-demo-eval'")
+    print(f"              look at them with: make mlflow-ui   (http://127.0.0.1:5000)")
+    print(f"contact sheets and result JSON: {Path(args.out) / 'eval'}")
+    print(f"summary:      {out / 'summary.json'}")
+    print("wall time:    " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()))
+    return 0
+
+
+def print_table(rows: list[dict], scenarios: list[str]) -> None:
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    by = {(r["variant"], r["scenario"]): r for r in rows}
+    print("\n| policy | " + " | ".join(scenarios) + " |")
+    print("|---|" + "---|" * len(scenarios))
+    for v in variants:
+        cells = [f"{by[(v, s)]['score_mean']:.3f} ± {by[(v, s)]['score_std']:.3f}" if (v, s) in by else "-" for s in scenarios]
+        print(f"| {v} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

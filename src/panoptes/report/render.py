@@ -1,0 +1,103 @@
+"""``panoptes report``: a Markdown table of success per variant and scenario, and a bar chart in the
+style of the paper's figures (one group per scenario, one bar per variant, error bars = spread over
+seeds). The reference rows (scripted expert, do-nothing) come first and last."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from panoptes.report.results import Cell, EvalRun, read_runs, table
+
+REFERENCE_FIRST = ("expert",)
+REFERENCE_LAST = ("do-nothing",)
+SCENARIO_ORDER = ("nominal", "camera-dropout", "camera-latency", "unseen-colours", "unseen-objects", "robot-appearance")
+
+
+def _order(names, first=(), last=(), known=()) -> list[str]:
+    names = sorted(set(names), key=lambda n: (known.index(n) if n in known else len(known), n))
+    head = [n for n in first if n in names]
+    tail = [n for n in last if n in names]
+    return head + [n for n in names if n not in head and n not in tail] + tail
+
+
+def markdown(runs: list[EvalRun]) -> str:
+    cells = table(runs)
+    lines = []
+    for task in sorted({r.task for r in runs}):
+        variants = _order([r.variant for r in runs if r.task == task], REFERENCE_FIRST, REFERENCE_LAST)
+        scenarios = _order([r.scenario for r in runs if r.task == task], known=SCENARIO_ORDER)
+        lines += [f"### {task}", "", "Score (the paper's metric, %): mean ± spread over evaluation seeds (runs).", ""]
+        lines.append("| variant | " + " | ".join(scenarios) + " |")
+        lines.append("|---|" + "---|" * len(scenarios))
+        for v in variants:
+            row = [_fmt(cells.get((task, v, s))) for s in scenarios]
+            label = f"{v} (upper bound)" if v in REFERENCE_FIRST else f"{v} (lower bound)" if v in REFERENCE_LAST else v
+            lines.append(f"| {label} | " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _fmt(c: Cell | None) -> str:
+    if c is None:
+        return "–"
+    return f"{100 * c.mean:.1f} ± {100 * c.std:.1f} (n={c.n})"
+
+
+def bar_chart(runs: list[EvalRun], path: Path, task: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    cells = table(runs)
+    variants = _order([r.variant for r in runs if r.task == task], REFERENCE_FIRST, REFERENCE_LAST)
+    scenarios = _order([r.scenario for r in runs if r.task == task], known=SCENARIO_ORDER)
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(scenarios) + 1.5), 3.2), dpi=150)
+    width = 0.8 / max(len(variants), 1)
+    colours = plt.get_cmap("tab10")
+    for i, v in enumerate(variants):
+        means = [100 * cells[(task, v, s)].mean if (task, v, s) in cells else np.nan for s in scenarios]
+        stds = [100 * cells[(task, v, s)].std if (task, v, s) in cells else 0 for s in scenarios]
+        x = np.arange(len(scenarios)) + (i - (len(variants) - 1) / 2) * width
+        colour = "0.35" if v in REFERENCE_FIRST else "0.75" if v in REFERENCE_LAST else colours(i % 10)
+        hatch = "//" if v in REFERENCE_FIRST + REFERENCE_LAST else None
+        bars = ax.bar(x, means, width * 0.92, yerr=stds, capsize=2, label=v, color=colour, hatch=hatch,
+                      edgecolor="white", linewidth=0.5, error_kw={"elinewidth": 0.8})  # fmt: skip
+        for b, m in zip(bars, means):
+            if np.isfinite(m):
+                ax.text(b.get_x() + b.get_width() / 2, m + 1.5, f"{m:.0f}", ha="center", va="bottom", fontsize=6)
+    ax.set_xticks(np.arange(len(scenarios)), scenarios, fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(task, fontsize=10)
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
+    ax.yaxis.grid(True, linewidth=0.4, alpha=0.5)
+    ax.set_axisbelow(True)
+    ax.legend(fontsize=7, frameon=False, ncol=min(len(variants), 4), loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def write_report(uri: str, experiment: str, out_dir: str | Path) -> dict[str, Path]:
+    runs = read_runs(uri, experiment)
+    if not runs:
+        raise LookupError(f"no evaluation runs (tag panoptes.kind=eval) in experiment {experiment!r} at {uri}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md = out / "report.md"
+    written = {"markdown": md}
+    text = ["# Simulation results", ""]
+    for task in sorted({r.task for r in runs}):
+        png = bar_chart(runs, out / f"{task}.png", task)
+        written[task] = png
+    text.append(markdown(runs))
+    for task in sorted({r.task for r in runs}):
+        text.append(f"![{task}]({task}.png)\n")
+    md.write_text("\n".join(text))
+    return written

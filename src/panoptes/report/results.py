@@ -1,0 +1,66 @@
+"""Evaluation results read back from MLflow: one row per evaluation run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalRun:
+    run_id: str
+    task: str
+    scenario: str
+    variant: str
+    score: float  # the run's mean episode score (the paper's metric)
+    seed: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class Cell:
+    mean: float
+    std: float
+    n: int  # evaluation runs (seeds) pooled
+
+
+def read_runs(uri: str, experiment: str) -> list[EvalRun]:
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        names = [e.name for e in client.search_experiments()]
+        raise LookupError(f"no MLflow experiment {experiment!r} at {uri}; experiments there: {names}")
+    runs = []
+    page = None
+    while True:
+        batch = client.search_runs(
+            [exp.experiment_id], filter_string="tags.`panoptes.kind` = 'eval'", max_results=1000, page_token=page
+        )
+        for r in batch:
+            if "score_mean" not in r.data.metrics:
+                continue
+            t = r.data.tags
+            runs.append(
+                EvalRun(
+                    run_id=r.info.run_id,
+                    task=t.get("task", "?"),
+                    scenario=t.get("scenario", "?"),
+                    variant=t.get("variant", "?"),
+                    score=float(r.data.metrics["score_mean"]),
+                    seed=r.data.params.get("seed", "?"),
+                )  # fmt: skip
+            )
+        page = batch.token
+        if not page:
+            break
+    return runs
+
+
+def table(runs: list[EvalRun]) -> dict[tuple[str, str, str], Cell]:
+    """(task, variant, scenario) -> mean and spread of the run scores (over seeds)."""
+    groups: dict[tuple[str, str, str], list[float]] = {}
+    for r in runs:
+        groups.setdefault((r.task, r.variant, r.scenario), []).append(r.score)
+    return {k: Cell(mean=float(np.mean(v)), std=float(np.std(v)), n=len(v)) for k, v in groups.items()}

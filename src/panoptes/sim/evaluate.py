@@ -1,0 +1,235 @@
+"""Closed-loop evaluation in simulation, through the same runtime a hardware rollout uses.
+
+``evaluate(policy, EvalConfig)`` runs N episodes of a task under a scenario: the simulated robot is
+the FrameSource/JointSource/JointSink, camera faults wrap its frames (runtime/faults.py), the
+observation assembler and chunk runner (runtime/) drive the policy. The result goes to a JSON file,
+to MLflow, and each episode gets a contact sheet of top-down frames (PNG) a person can look at.
+
+The policy is a checkpoint path, an object with the ChunkPolicy protocol, or one of the reference
+rows: ``expert`` (the scripted expert with privileged state, the upper bound) and ``do-nothing``
+(holds its pose, the lower bound).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from panoptes.runtime.faults import FaultyFrameSource
+from panoptes.runtime.observer import ObservationAssembler
+from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
+from panoptes.sim.env import SimConfig, SimRobot
+from panoptes.sim.scenarios import get_scenario
+
+EXPERT = "expert"
+DO_NOTHING = "do-nothing"
+SHEET_CAMERA = "top_down"
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    task: str = "sweep"
+    scenario: str = "nominal"
+    episodes: int = 10
+    seed: int = 100_000  # episode k uses seed + k; collection uses small seeds, so they never meet
+    width: int = 96
+    height: int = 96
+    task_overrides: dict[str, Any] = field(default_factory=dict)
+    out_dir: str = "outputs/eval"
+    sheets: bool = True
+    sheet_every_s: float = 1.0
+    sheet_size: int = 160
+    mlflow_uri: str | None = None
+    experiment: str = "panoptes-eval"
+    variant: str | None = None  # the row label in reports; default from the checkpoint's config
+    T_a: int | None = None
+    asynchronous: bool = False
+    max_frame_age_s: float = 1.0
+    blink_mode: str | None = None  # default: the checkpoint's; "mask" for reference rows
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        get_scenario(self.scenario)  # raises with the known names
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    score: float
+    success: bool
+    seconds: float
+    sheet: str | None = None
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolicy | str, str, str]:
+    """-> (policy or reference name, variant label, blink mode)."""
+    if not isinstance(spec, str):
+        return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask"
+    if spec in (EXPERT, DO_NOTHING):
+        return spec, cfg.variant or spec, cfg.blink_mode or "mask"
+    from panoptes.training.checkpoint import load_policy
+
+    loaded = load_policy(spec)
+    blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
+    return loaded.policy, cfg.variant or loaded.cfg.name, blink
+
+
+def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
+    from panoptes.sim.tasks import get_task
+
+    scenario = get_scenario(cfg.scenario)
+    policy, variant, blink = resolve_policy(spec, cfg)
+    task = get_task(cfg.task, **{**scenario.task_overrides, **cfg.task_overrides})
+    if policy == DO_NOTHING:
+        policy = HoldPolicy(camera_names=["head_tip"])
+    cameras = () if policy == EXPERT else tuple(policy.camera_names)
+    env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance))
+    out = Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = []
+    try:
+        for k in range(cfg.episodes):
+            seed = cfg.seed + k
+            sheet = out / f"episode{k:03d}_seed{seed}.png" if cfg.sheets else None
+            if policy == EXPERT:
+                ep = _expert_episode(env, seed, cfg, sheet)
+            else:
+                ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet)
+            episodes.append(ep)
+    finally:
+        env.close()
+    scores = np.array([e.score for e in episodes])
+    result = {
+        "task": cfg.task,
+        "scenario": cfg.scenario,
+        "variant": variant,
+        "policy": spec if isinstance(spec, str) else type(spec).__name__,
+        "blink_mode": blink,
+        "score_mean": float(scores.mean()),
+        "score_std": float(scores.std()),
+        "success_rate": float(np.mean([e.success for e in episodes])),
+        "episodes": [asdict(e) for e in episodes],
+        "config": asdict(cfg),
+    }
+    path = out / "result.json"
+    path.write_text(json.dumps(result, indent=1))
+    result["json"] = str(path)
+    if cfg.mlflow_uri:
+        log_to_mlflow(result, cfg.mlflow_uri, cfg.experiment, out)
+    return result
+
+
+def _policy_episode(env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: str, scenario, sheet) -> EpisodeResult:
+    env.reset(seed)
+    frames = FaultyFrameSource(env, scenario.faults_for(seed))
+    assembler = ObservationAssembler(
+        frames, env, policy.camera_names, policy.T_o, env.clock, blink_mode=blink, max_frame_age_s=cfg.max_frame_age_s
+    )
+    runner = ChunkRunner(
+        policy, assembler, env, env.clock, env.robot.joint_limits,
+        RunnerConfig(control_hz=env.config.control_hz, action_hz=env.config.obs_hz, T_a=cfg.T_a,
+                     asynchronous=cfg.asynchronous),
+    )  # fmt: skip
+    pictures: list[tuple[float, np.ndarray]] = []
+    next_picture = [0.0]
+
+    def stop() -> bool:
+        if sheet is not None and env.data.time >= next_picture[0]:
+            pictures.append((float(env.data.time), env.view(SHEET_CAMERA, cfg.sheet_size)))
+            next_picture[0] += cfg.sheet_every_s
+        return env.score().score >= 1.0
+
+    start = time.perf_counter()
+    stats = runner.run(env.task.episode_seconds, stop=stop)
+    score = env.score()
+    _finish_sheet(env, sheet, pictures, score.score, cfg)
+    return EpisodeResult(
+        seed=seed, score=score.score, success=score.success, seconds=time.perf_counter() - start,
+        sheet=str(sheet) if sheet else None,
+        stats={"chunks": stats.chunks, "ticks": stats.ticks, "skipped_actions": stats.skipped_actions,
+               "velocity_limited": stats.velocity_limited, "dropped": frames.stats.dropped,
+               "delayed": frames.stats.delayed, "camera_steps": frames.stats.steps,
+               "mean_inference_s": float(np.mean(stats.inference_s)) if stats.inference_s else 0.0},
+    )  # fmt: skip
+
+
+def _expert_episode(env: SimRobot, seed: int, cfg: EvalConfig, sheet) -> EpisodeResult:
+    from panoptes.sim.collect import run_expert_episode
+
+    pictures: list[tuple[float, np.ndarray]] = []
+    next_picture = [0.0]
+
+    def on_step(_record) -> None:
+        if sheet is not None and env.data.time >= next_picture[0]:
+            pictures.append((float(env.data.time), env.view(SHEET_CAMERA, cfg.sheet_size)))
+            next_picture[0] += cfg.sheet_every_s
+
+    start = time.perf_counter()
+    run_expert_episode(env, seed, record=on_step, episode_id="expert")
+    score = env.score()
+    _finish_sheet(env, sheet, pictures, score.score, cfg)
+    return EpisodeResult(seed=seed, score=score.score, success=score.success, seconds=time.perf_counter() - start,
+                         sheet=str(sheet) if sheet else None)  # fmt: skip
+
+
+def _finish_sheet(env: SimRobot, sheet, pictures, score: float, cfg: EvalConfig) -> None:
+    if sheet is None:
+        return
+    pictures.append((float(env.data.time), env.view(SHEET_CAMERA, cfg.sheet_size)))
+    write_contact_sheet(sheet, pictures, title=f"{env.task.name} seed {env.seed}: score {score:.2f}")
+
+
+def write_contact_sheet(
+    path: Path, pictures: list[tuple[float, np.ndarray]], title: str = "", columns: int = 8
+) -> None:
+    """Frames in a grid, each labelled with its time; RGB in, PNG out."""
+    import cv2
+
+    tiles = []
+    for t, img in pictures:
+        tile = np.ascontiguousarray(img.copy())
+        cv2.putText(tile, f"{t:.1f}s", (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    h, w = tiles[0].shape[:2]
+    while len(tiles) % columns:
+        tiles.append(np.zeros((h, w, 3), np.uint8))
+    rows = [np.concatenate(tiles[i : i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    grid = np.concatenate(rows, axis=0)
+    header = np.full((22, grid.shape[1], 3), 255, np.uint8)
+    cv2.putText(header, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    image = np.concatenate([header, grid], axis=0)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
+        raise OSError(f"could not write the contact sheet {path}")
+
+
+def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: Path | None = None) -> str:
+    """One MLflow run per evaluation; ``panoptes report`` reads these back. Returns the run id."""
+    import mlflow
+
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment(experiment)
+    name = f"eval/{result['task']}/{result['scenario']}/{result['variant']}"
+    with mlflow.start_run(run_name=name) as run:
+        mlflow.set_tags({"panoptes.kind": "eval", "task": result["task"], "scenario": result["scenario"],
+                         "variant": result["variant"]})  # fmt: skip
+        cfg = result["config"]
+        mlflow.log_params({"policy": result["policy"], "episodes": cfg["episodes"], "seed": cfg["seed"],
+                           "blink_mode": result["blink_mode"], "render": f"{cfg['width']}x{cfg['height']}"})  # fmt: skip
+        mlflow.log_metrics({"score_mean": result["score_mean"], "score_std": result["score_std"],
+                            "success_rate": result["success_rate"]})  # fmt: skip
+        for i, ep in enumerate(result["episodes"]):
+            mlflow.log_metric("episode_score", ep["score"], step=i)
+        if artifacts is not None:
+            mlflow.log_artifacts(str(artifacts))
+        return run.info.run_id
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in text)

@@ -1,0 +1,171 @@
+"""The inference engine: the rolling feature cache gives exactly the naive path's actions, while
+encoding only the newest step; one batch per call; DDIM steps settable; the runner accepts it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import torch
+
+from panoptes.config import deep_merge, experiment_from_dict
+from panoptes.policy.model import WholeBodyPolicy
+from panoptes.robot import get_robot
+from panoptes.runtime.inference import InferenceConfig, InferenceEngine, cpu_has_amx_bf16, use_bf16
+from panoptes.runtime.runner import ChunkPolicy, predict_chunk
+
+ROBOT = get_robot("robopanoptes")
+J = ROBOT.n_joints
+TINY = {
+    "name": "tiny",
+    "encoder": {"name": "tiny-cnn", "weights": "random"},
+    "observation": {"variant": "neck"},
+    "policy": {"n_layers": 2, "d_model": 32, "n_heads": 2, "d_ff": 64, "image_dim": 16, "dropout": 0.0},
+    "diffusion": {"inference_steps": 4},
+    "jitter": {"enabled": True},  # training-only: must not run at inference
+}
+STATS = {
+    "joints": {"min": [-1.0] * J, "max": [1.0] * J},
+    "action": {"min": [-1.0] * J, "max": [1.0] * J},
+    "pose": {"min": [-0.3, -0.3, 0.0, -1, -1, -1, -1, -1, -1], "max": [0.3, 0.3, 0.5, 1, 1, 1, 1, 1, 1]},
+}
+
+
+def make_policy(**delta) -> WholeBodyPolicy:
+    torch.manual_seed(0)
+    policy = WholeBodyPolicy(experiment_from_dict(deep_merge(TINY, delta)), ROBOT, STATS).eval()
+    for module in (policy.tokens, policy.step_token, policy.transformer):  # unit gain: actions depend on images
+        for p in module.parameters():
+            if p.ndim >= 2:
+                torch.nn.init.normal_(p, std=p.shape[-1] ** -0.5)
+    return policy
+
+
+def stream(policy: WholeBodyPolicy, n: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """The observations a runner sees over ``n`` observation ticks: a window of T_o steps sliding one
+    step at a time (the first window padded by repeating its step, as the assembler does)."""
+    rng = np.random.default_rng(seed)
+    N = policy.n_cameras
+    steps = [
+        (rng.integers(0, 256, (N, 24, 32, 3), dtype=np.uint8), rng.normal(0, 0.3, J).astype(np.float32))
+        for _ in range(n)
+    ]
+    out = []
+    for i in range(n):
+        window = [steps[max(0, j)] for j in range(i - policy.T_o + 1, i + 1)]
+        out.append(
+            {
+                "images": np.stack([w[0] for w in window])[None],
+                "camera_valid": np.ones((1, policy.T_o, N), bool),
+                "joints": np.stack([w[1] for w in window])[None],
+            }
+        )
+    return out
+
+
+def naive(policy: WholeBodyPolicy, obs: dict, seed: int, steps: int | None = None) -> torch.Tensor:
+    tensors = {k: torch.from_numpy(v) for k, v in obs.items()}
+    return policy.predict_action(tensors, num_inference_steps=steps, generator=torch.Generator().manual_seed(seed))
+
+
+@contextmanager
+def count_encoder_images(policy: WholeBodyPolicy) -> Iterator[list[int]]:
+    """The batch size of every encoder call inside the block."""
+    batches: list[int] = []
+    handle = policy.encoder.register_forward_hook(lambda m, args, out: batches.append(args[0].shape[0]))
+    try:
+        yield batches
+    finally:
+        handle.remove()
+
+
+@pytest.fixture(scope="module")
+def policy() -> WholeBodyPolicy:
+    return make_policy()
+
+
+def test_cached_engine_equals_naive_path_and_encodes_only_the_newest_step(policy):
+    engine = InferenceEngine(policy, InferenceConfig(exact=True))
+    obs_stream = stream(policy, 5)
+    expected = [naive(policy, obs, seed=i) for i, obs in enumerate(obs_stream)]
+    with count_encoder_images(policy) as batches:
+        for i, obs in enumerate(obs_stream):
+            got = engine.predict_action(obs, generator=torch.Generator().manual_seed(i))
+            assert torch.equal(got, expected[i]), f"call {i}: max diff {(got - expected[i]).abs().max()}"
+    N = policy.n_cameras
+    # First call: both steps are the same padded step, encoded once. Later: only the newest step.
+    assert batches == [N] * 5
+    assert engine.stats.steps_encoded == 5 and engine.stats.steps_reused == 5
+    # Different generators give different samples, so the equality above is not vacuous.
+    assert not torch.equal(expected[0], naive(policy, obs_stream[0], seed=99))
+
+
+def test_a_changed_frame_is_never_taken_from_the_cache(policy):
+    engine = InferenceEngine(policy, InferenceConfig(exact=True))
+    first, second = stream(policy, 2)
+    engine.predict_action(first, generator=torch.Generator().manual_seed(0))
+    tampered = {k: v.copy() for k, v in second.items()}
+    tampered["images"][0, 0, 1, 3, 4, 0] ^= 1  # one bit of one pixel of the older step's camera 1
+    got = engine.predict_action(tampered, generator=torch.Generator().manual_seed(1))
+    assert engine.stats.steps_reused == 1  # only the first call's padding: nothing matched the tampered step
+    assert torch.equal(got, naive(policy, tampered, seed=1))
+
+
+def test_all_missing_steps_are_one_encoder_batch_and_cache_can_be_off(policy):
+    engine = InferenceEngine(policy, InferenceConfig(exact=True, feature_cache=False))
+    obs = stream(policy, 3)[2]  # two distinct steps
+    with count_encoder_images(policy) as batches:
+        got = engine.predict_action(obs, generator=torch.Generator().manual_seed(4))
+        engine.predict_action(obs, generator=torch.Generator().manual_seed(4))
+    assert batches == [policy.T_o * policy.n_cameras] * 2  # no cache: every call re-encodes both, in one batch
+    assert torch.equal(got, naive(policy, obs, seed=4))
+
+
+def test_ddim_steps_are_settable_and_prefetch_fills_the_cache(policy):
+    engine = InferenceEngine(policy, InferenceConfig(exact=True, num_inference_steps=2))
+    obs = stream(policy, 3)
+    assert engine.num_inference_steps == 2
+    a = engine.predict_action(obs[1], generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, naive(policy, obs[1], seed=0, steps=2))
+    b = engine.predict_action(obs[1], num_inference_steps=3, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(b, naive(policy, obs[1], seed=0, steps=3)) and not torch.equal(a, b)
+    with count_encoder_images(policy) as batches:
+        engine.prefetch(obs[2])  # its older step is cached already: encodes the newest only
+        engine.predict_action(obs[2])
+    assert batches == [policy.n_cameras]
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        InferenceEngine(policy, InferenceConfig(num_inference_steps=51))
+
+
+def test_engine_is_a_chunk_policy_for_the_runner(policy):
+    engine = InferenceEngine(policy, InferenceConfig(exact=True))
+    assert isinstance(engine, ChunkPolicy)
+    assert (engine.camera_names, engine.T_o, engine.T_p, engine.T_a) == (
+        policy.camera_names,
+        policy.T_o,
+        policy.T_p,
+        policy.T_a,
+    )
+    chunk = predict_chunk(engine, stream(policy, 1)[0])  # the runner's own call, under inference_mode
+    assert chunk.shape == (policy.T_p, J) and np.isfinite(chunk).all()
+
+
+def test_fast_path_stays_within_rounding_and_bf16_only_where_it_helps(policy):
+    assert use_bf16("fp32", torch.device("cpu")) is False
+    assert use_bf16("bf16", torch.device("cpu"), width=32) is True
+    assert use_bf16("auto", torch.device("cuda"), width=32) is True
+    if cpu_has_amx_bf16():
+        assert use_bf16("auto", torch.device("cpu")) is True  # the encoder
+        assert use_bf16("auto", torch.device("cpu"), width=256) is False  # a narrow decoder is faster in fp32
+    obs = stream(policy, 2)[1]
+    ref = naive(policy, obs, seed=0)
+    fast = InferenceEngine(policy, InferenceConfig(precision="fp32"))  # cached-KV denoiser, channels-last encoder
+    assert fast.cached_kv and fast.channels_last and not fast.encoder_bf16
+    got = fast.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-5)
+    bf16 = InferenceEngine(policy, InferenceConfig(precision="bf16"))
+    got = bf16.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    assert got.dtype == torch.float32 and torch.isfinite(got).all()
+    assert (got - ref).abs().max() < 0.1  # bf16 rounding, radians; the bench reports the paper model's figure

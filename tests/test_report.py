@@ -1,0 +1,43 @@
+"""``panoptes report``: MLflow evaluation runs -> Markdown table (mean and spread over seeds) + PNG."""
+
+import numpy as np
+
+from panoptes.report.render import write_report
+from panoptes.report.results import read_runs, table
+from panoptes.sim.evaluate import log_to_mlflow
+
+
+def fake_result(variant, scenario, score, seed):
+    return {
+        "task": "sweep", "scenario": scenario, "variant": variant, "policy": variant, "blink_mode": "mask",
+        "score_mean": score, "score_std": 0.0, "success_rate": float(score > 0.9),
+        "episodes": [{"score": score}], "config": {"episodes": 1, "seed": seed, "width": 32, "height": 32},
+    }  # fmt: skip
+
+
+def test_report_table_and_chart(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    rows = {
+        ("expert", "nominal"): [1.0, 0.9],
+        ("do-nothing", "nominal"): [0.0, 0.0],
+        ("whole-body", "nominal"): [0.8, 0.6],
+        ("whole-body", "camera-dropout"): [0.7, 0.5],
+        ("top-down", "nominal"): [0.4, 0.2],
+    }
+    for (variant, scenario), scores in rows.items():
+        for seed, s in enumerate(scores):
+            log_to_mlflow(fake_result(variant, scenario, s, seed), uri, "eval-test")
+    runs = read_runs(uri, "eval-test")
+    assert len(runs) == 10
+    cells = table(runs)
+    c = cells[("sweep", "whole-body", "nominal")]
+    assert c.n == 2 and np.isclose(c.mean, 0.7) and np.isclose(c.std, 0.1)
+    written = write_report(uri, "eval-test", tmp_path / "report")
+    md = written["markdown"].read_text()
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    assert lines[0] == "| variant | nominal | camera-dropout |"
+    assert lines[2].startswith("| expert (upper bound) | 95.0 ± 5.0 (n=2)")
+    assert lines[-1].startswith("| do-nothing (lower bound) | 0.0 ± 0.0 (n=2) | – |")
+    assert "| whole-body | 70.0 ± 10.0 (n=2) | 60.0 ± 10.0 (n=2) |" in md
+    png = written["sweep"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
