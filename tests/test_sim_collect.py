@@ -67,6 +67,19 @@ def test_collected_shards_train_for_a_few_steps(dataset, tmp_path):
     out = evaluate(str(result.checkpoint), ecfg)
     assert out["variant"] == "sim-smoke" and out["episodes"][0]["stats"]["chunks"] == 1
 
+    # The command works in a bare environment: loading the policy imports mujoco (through
+    # pytorch-kinematics), so the CLI must pick the headless GL backend before that happens.
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    cmd = [sys.executable, "-m", "panoptes.cli.main", "sim", "eval", "--checkpoint", str(result.checkpoint),
+           "--task", "sweep-easy", "--episodes", "1", "--size", "16", "--set", "episode_seconds=0.3",
+           "--out", str(tmp_path / "eval2"), "--mlflow-uri", f"sqlite:///{tmp_path}/m.db"]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
 
 def test_interrupt_keeps_completed_episodes(tmp_path, monkeypatch):
     real = collect_mod.run_expert_episode

@@ -56,6 +56,9 @@ def parse_sets(items: list[str]) -> dict:
 
 
 def _collect(args: argparse.Namespace) -> int:
+    from panoptes.sim.backend import default_gl
+
+    default_gl()  # first: later imports (pytorch-kinematics) import mujoco
     from panoptes.sim.collect import CollectConfig, collect
 
     cfg = CollectConfig(
@@ -73,6 +76,9 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from panoptes.sim.backend import default_gl
+
+    default_gl()
     from panoptes.sim.evaluate import EvalConfig, evaluate
 
     cfg = EvalConfig(

@@ -17,9 +17,16 @@ SYSTEM_PACKAGES = {
 }
 
 
+def default_gl() -> None:
+    """Choose the headless GL backend unless the user did. Call it before anything imports mujoco:
+    note that pytorch-kinematics (camera poses, so every policy) imports mujoco when it is imported,
+    which is why evaluation and collection call this first."""
+    os.environ.setdefault("MUJOCO_GL", DEFAULT_GL)
+
+
 def import_mujoco() -> ModuleType:
     """Import mujoco with a headless GL backend; say which extra to install when it is missing."""
-    os.environ.setdefault("MUJOCO_GL", DEFAULT_GL)
+    default_gl()
     try:
         import mujoco
     except ImportError as e:

@@ -88,7 +88,10 @@ def run_expert_episode(env: SimRobot, seed: int, record=None, episode_id: str = 
 
 
 def collect(cfg: CollectConfig) -> CollectSummary:
+    from panoptes.sim.backend import default_gl
     from panoptes.sim.tasks import get_task
+
+    default_gl()
 
     task = get_task(cfg.task, **cfg.task_overrides)
     env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height))

@@ -82,7 +82,10 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
 
 
 def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
+    from panoptes.sim.backend import default_gl
     from panoptes.sim.tasks import get_task
+
+    default_gl()  # before the policy's kinematics import mujoco
 
     scenario = get_scenario(cfg.scenario)
     policy, variant, blink = resolve_policy(spec, cfg)
