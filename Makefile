@@ -14,7 +14,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
 TASK  ?= sweep
-SEEDS ?= 0 1 2
+SEEDS ?= 0
 
 .PHONY: help
 help: ## Show this help
@@ -61,6 +61,7 @@ demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, eva
 .PHONY: ablations
 ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TASK=sweep SEEDS="0 1"
 	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS)
+	$(PANOPTES) report
 
 .PHONY: bench
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)

@@ -240,8 +240,10 @@ def cmd_rollout(args) -> int:
     robot = _robot(cfg)
     if args.duration:
         cfg.rollout.max_duration_s = args.duration
+    from panoptes.runtime.inference import InferenceEngine
+
     loaded = load_policy(args.checkpoint, robot=robot)
-    policy = loaded.policy
+    policy = InferenceEngine(loaded.policy)  # the same fast path as `panoptes sim eval` and `bench inference`
     record = args.record or cfg.rollout.record
     stream = None
     if record:

@@ -24,8 +24,8 @@ EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cp
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m panoptes.demo", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="sweep-easy", help="sim task for collection and evaluation")
-    p.add_argument("--episodes", type=int, default=24, help="demonstrations to collect")
-    p.add_argument("--eval-episodes", type=int, default=5, help="rollouts per scenario and row")
+    p.add_argument("--episodes", type=int, default=16, help="demonstrations to collect")
+    p.add_argument("--eval-episodes", type=int, default=2, help="rollouts per scenario and row")
     p.add_argument("--size", type=int, default=96, help="render side in pixels")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
     p.add_argument("--experiment", default=str(EXPERIMENT))

@@ -76,9 +76,12 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
         return spec, cfg.variant or spec, cfg.blink_mode or "mask"
     from panoptes.training.checkpoint import load_policy
 
+    from panoptes.runtime.inference import InferenceEngine
+
     loaded = load_policy(spec)
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
-    return loaded.policy, cfg.variant or loaded.cfg.name, blink
+    # The deployment path: rolling feature cache (21 images a call, not 42), bf16 where the CPU has AMX.
+    return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink
 
 
 def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
@@ -216,7 +219,11 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
     """One MLflow run per evaluation; ``panoptes report`` reads these back. Returns the run id."""
     import mlflow
 
+    from panoptes.training.fit import artifact_location
+
     mlflow.set_tracking_uri(uri)
+    if mlflow.get_experiment_by_name(experiment) is None:  # artifacts beside the store, not in the cwd
+        mlflow.create_experiment(experiment, artifact_location=artifact_location(uri))
     mlflow.set_experiment(experiment)
     name = f"eval/{result['task']}/{result['scenario']}/{result['variant']}"
     with mlflow.start_run(run_name=name) as run:

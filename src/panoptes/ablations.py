@@ -1,0 +1,91 @@
+"""``make ablations TASK=sweep SEEDS="0 1 2"``: the paper's variants for one task, trained and evaluated.
+
+For each variant (whole_body, top_down, head, neck, resnet_scratch, no_pose, no_blink for sweep) and
+each seed: train ``experiments/<task>/<variant>.yaml`` under the cpu compute profile, then evaluate the
+checkpoint closed-loop on each scenario. Training runs go to the MLflow experiment
+``panoptes-ablations-<task>``, evaluations to ``panoptes-eval`` (tagged with variant and seed), where
+``panoptes report`` groups them: mean and spread over seeds per variant and scenario, with the expert
+and do-nothing reference rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+VARIANTS = {
+    "sweep": ["whole_body", "top_down", "head", "neck", "resnet_scratch", "no_pose", "no_blink"],
+    "unbox": ["whole_body", "top_down", "head", "no_pose", "no_blink"],
+    "stow": ["whole_body", "top_down", "head", "no_pose", "no_blink"],
+}
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m panoptes.ablations", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="sweep", choices=sorted(VARIANTS))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
+    p.add_argument("--sim-task", default=None, help="simulator task (default: the experiment task)")
+    p.add_argument("--episodes", type=int, default=24, help="demonstrations to collect when the dataset is missing")
+    p.add_argument("--eval-episodes", type=int, default=3)
+    p.add_argument("--scenarios", nargs="+", default=["nominal", "camera-dropout"])
+    p.add_argument("--size", type=int, default=96)
+    p.add_argument("--profile", default=str(EXPERIMENTS / "cpu.yaml"))
+    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
+    p.add_argument("--out", default="outputs/ablations")
+    p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.max_epochs=5")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from panoptes.config import load_experiment
+    from panoptes.sim.collect import CollectConfig, collect
+    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig, evaluate
+    from panoptes.training.fit import train
+
+    sim_task = args.sim_task or args.task
+    variants = args.variants or VARIANTS[args.task]
+    unknown = sorted(set(variants) - set(VARIANTS[args.task]))
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
+    data = Path("data") / f"ablations-{sim_task}"
+    if not (data / "manifest.json").exists():
+        print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
+        collect(CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size))
+
+    def run_eval(spec: str, label: str, scenario: str, seed: int | None) -> None:
+        r = evaluate(
+            spec,
+            EvalConfig(task=sim_task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
+                       height=args.size, out_dir=str(Path(args.out) / "eval" / f"seed{seed}"),
+                       mlflow_uri=args.mlflow_uri, experiment="panoptes-eval", variant=label),
+        )  # fmt: skip
+        print(f"  {label:<16} seed {seed}  {scenario:<16} score {r['score_mean']:.3f}")
+
+    for scenario in args.scenarios:
+        for ref in (EXPERT, DO_NOTHING):
+            run_eval(ref, ref, scenario, None)
+    for variant in variants:
+        for seed in args.seeds:
+            cfg = load_experiment(
+                EXPERIMENTS / args.task / f"{variant}.yaml",
+                [f"task={sim_task}", f"data.path={data}", f"train.seed={seed}", f"tracking.uri={args.mlflow_uri}",
+                 f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={args.out}/runs",
+                 "train.progress_bar=false", *args.overrides],
+                profiles=[args.profile],
+            )  # fmt: skip
+            result = train(cfg, tags={"panoptes.variant": variant, "panoptes.seed": str(seed)})
+            print(f"{variant} seed {seed}: {result.checkpoint}")
+            for scenario in args.scenarios:
+                run_eval(str(result.checkpoint), variant, scenario, seed)
+    print("\nnext: panoptes report   (reads the 'panoptes-eval' runs from", args.mlflow_uri + ")")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
