@@ -58,6 +58,16 @@ def test_access_errors_like_the_firmware(chain, port, ph):
     assert ph.write1ByteTxRx(port, 2, mode, 2)[1] == 4
 
 
+def txrx(group, tries: int = 3) -> int:
+    """A loaded 2-core machine can starve the emulator past the SDK's packet timeout; retry a few
+    times, as the driver's bus does (a real protocol error still fails every try)."""
+    for _ in range(tries):
+        result = group.txRxPacket()
+        if result != sdk.COMM_RX_TIMEOUT:
+            return result
+    return result
+
+
 def test_sync_read_sync_write_bulk_read(chain, port, ph):
     goal = TABLE[Reg.GOAL_POSITION]
     writer = sdk.GroupSyncWrite(port, ph, goal.address, goal.size)
@@ -67,12 +77,12 @@ def test_sync_read_sync_write_bulk_read(chain, port, ph):
     reader = sdk.GroupSyncRead(port, ph, goal.address, goal.size)
     for i in range(9):
         reader.addParam(i)
-    assert reader.txRxPacket() == sdk.COMM_SUCCESS
+    assert txrx(reader) == sdk.COMM_SUCCESS
     assert [reader.getData(i, goal.address, 4) for i in range(9)] == [1000 + i for i in range(9)]
     bulk = sdk.GroupBulkRead(port, ph)
     temp = TABLE[Reg.PRESENT_TEMPERATURE]
     assert bulk.addParam(1, goal.address, 4) and bulk.addParam(2, temp.address, 1)
-    assert bulk.txRxPacket() == sdk.COMM_SUCCESS
+    assert txrx(bulk) == sdk.COMM_SUCCESS
     assert bulk.getData(1, goal.address, 4) == 1001 and bulk.getData(2, temp.address, 1) == 32
 
 

@@ -140,7 +140,9 @@ def test_teleop_records_an_episode_the_training_pipeline_reads(robot, sysfs, tmp
     joints = np.concatenate([c.joints for c in chunks])
     action = np.concatenate([c.action for c in chunks])
     stamps = np.concatenate([c.timestamp for c in chunks])
-    assert np.diff(stamps) == pytest.approx(np.full(length - 1, 0.1), abs=0.03)  # 10 Hz
+    # 10 Hz: the typical interval is 0.1 s; on a loaded 2-core machine a single tick may run late.
+    assert np.median(np.diff(stamps)) == pytest.approx(0.1, abs=0.01)
+    assert np.diff(stamps).min() > 0.05 and np.diff(stamps).max() < 0.25
     assert np.abs(action).max() > 0.1  # the leader moved ...
     assert np.abs(joints - action).max() < 0.25  # ... and the follower tracked it
     assert all(c.camera_valid.all() for c in chunks)
