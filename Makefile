@@ -65,7 +65,7 @@ ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TAS
 
 .PHONY: bench
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)
-	$(PANOPTES) bench all
+	$(PANOPTES) bench all --threads $(or $(THREADS),1)
 
 .PHONY: mlflow-ui
 mlflow-ui: $(STAMP) ## Open the MLflow UI on http://127.0.0.1:5000 for ./mlflow.db

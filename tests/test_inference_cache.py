@@ -137,6 +137,11 @@ def test_ddim_steps_are_settable_and_prefetch_fills_the_cache(policy):
     assert batches == [policy.n_cameras]
     with pytest.raises(ValueError, match="num_inference_steps"):
         InferenceEngine(policy, InferenceConfig(num_inference_steps=51))
+    assert InferenceConfig(compile="encoder,denoiser").compile == ("encoder", "denoiser")
+    with pytest.raises(ValueError, match="compile parts"):
+        InferenceConfig(compile="decoder")
+    with pytest.raises(ValueError, match="exact"):
+        InferenceConfig(exact=True, precision="bf16")
 
 
 def test_engine_is_a_chunk_policy_for_the_runner(policy):

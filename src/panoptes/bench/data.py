@@ -24,7 +24,7 @@ from statistics import median
 from typing import Any
 
 from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
-from panoptes.bench.setup import bench_config, config_summary
+from panoptes.bench.workloads import bench_config, config_summary
 
 TARGET_FRACTION = 0.8  # issue 5: the loader reaches >= 80 % of the raw decode loop's rate
 

@@ -12,7 +12,7 @@ from statistics import median
 from typing import Any
 
 from panoptes.bench.common import Figure, emit, interleaved, log
-from panoptes.bench.setup import bench_config, config_summary
+from panoptes.bench.workloads import bench_config, config_summary
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,7 +17,7 @@ from statistics import median
 from typing import Any
 
 from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
-from panoptes.bench.setup import (
+from panoptes.bench.workloads import (
     REFERENCE,
     ObservationStream,
     as_tensors,
@@ -36,7 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"], help="engine precision")
     p.add_argument("--ddim-steps", type=int, default=None, help="denoising steps (default: the experiment's)")
     p.add_argument(
-        "--compile", action="store_true", help="add a variant with torch.compile (encoder and denoising step)"
+        "--compile",
+        default=None,
+        metavar="PARTS",
+        help="add a variant with these parts torch.compiled: encoder, denoiser or encoder,denoiser",
     )
     p.add_argument("--frame-size", default=None, help="raw frame HxW (default: the encoder's input, e.g. 224x224)")
     p.add_argument("--batch", type=int, default=1)
@@ -59,8 +62,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
         )
     }
     if args.compile:
-        engines["engine-compiled"] = InferenceEngine(
-            policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps, compile=True)
+        engines[f"engine-compiled-{args.compile.replace(',', '+')}"] = InferenceEngine(
+            policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps, compile=args.compile)
         )
     n_steps = engines["engine"].num_inference_steps
     stream = ObservationStream(robot, policy.n_cameras, policy.T_o, frame_hw, args.repeats + 2, B=args.batch)
@@ -207,7 +210,7 @@ def _memory_probe(
     hw = _parse_hw(frame_size) if frame_size else (S, S)
     stream = ObservationStream(robot, policy.n_cameras, policy.T_o, hw, 4)
     engine = InferenceEngine(policy, InferenceConfig(precision=precision))
-    for k in range(1, 4):
+    for k in range(1, 3):  # the first call (padded step) and one steady-state call
         if path == "engine":
             engine.predict_action(stream.obs(k))
         else:

@@ -28,7 +28,7 @@ from statistics import median
 from typing import Any
 
 from panoptes.bench.common import Figure, emit, log, measured, target
-from panoptes.bench.setup import REFERENCE, bench_config, config_summary, is_paper_config
+from panoptes.bench.workloads import REFERENCE, bench_config, config_summary, is_paper_config
 
 TARGET_VS_REFERENCE = 30.0  # issue 5: >= 30x the reference's samples/s with the cache, paper configuration
 EPISODE_STEPS = 40  # longest generated episode; shorter when fewer windows are needed

@@ -71,13 +71,13 @@ def standard_set(quick: bool = False) -> list[list[str]]:
     """The argument lists ``bench all`` runs, in order (also what the README table quotes)."""
     r = lambda n: ["--repeats", "2" if quick else str(n)]  # noqa: E731
     return [
-        ["inference", "--experiment", PAPER, "--baseline", "--memory", *r(5)],
-        ["inference", "--experiment", CPU, "--baseline", *r(20)],
+        ["inference", "--experiment", PAPER, "--baseline", "--memory", "--compile", "encoder", *r(5)],
+        ["inference", "--experiment", CPU, "--baseline", "--compile", "encoder,denoiser", *r(20)],
         ["train", "--experiment", PAPER, "--baseline", "--ema-compare", "--batch-size", "2", *r(3)],
-        ["train", "--experiment", CPU, "--baseline", "--jitter-variants", "4", *r(5)],
+        ["train", "--experiment", CPU, "--baseline", "--jitter-variants", "2", *r(5)],
         ["data", "--baseline", "--memory", *r(3)],
         ["fk", "--baseline", *r(20)],
-        ["sim", "--experiment", CPU, *r(5)],
+        ["sim", "--experiment", CPU, "--baseline", *r(5)],
     ]
 
 

@@ -18,7 +18,7 @@ it does differently from ``WholeBodyPolicy.predict_action``:
 - **A faster denoiser on CPUs** (``runtime.denoiser.CachedKVDenoiser``): the cross-attention keys and
   values of the observation memory are projected once a chunk, not once a denoising step; and
   convolutional encoders run on channels-last tensors.
-- **torch.compile** of the encoder and the denoising step (``compile=True``), and **CUDA graphs** for the denoiser on a GPU
+- **torch.compile** of the encoder and/or the denoising step (``compile=("encoder", "denoiser")``), and **CUDA graphs** for the denoiser on a GPU
   (``cuda_graphs``; never built on a CPU).
 - The number of DDIM steps is settable per engine and per call.
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -57,6 +58,8 @@ class Precision(StrEnum):
 # At batch 1 on this AMX CPU, bf16 autocast makes the paper's 768-wide decoder 1.2-1.8x faster but a
 # 256-wide one 1.1-1.3x slower (casting costs more than the small products save; measured here).
 BF16_DECODER_MIN_WIDTH = 512
+STATS_KEPT = 10_000  # per-call timings kept (a deployment runs for hours)
+COMPILABLE = ("encoder", "denoiser")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -66,7 +69,9 @@ class InferenceConfig:
     feature_cache: bool = True  # reuse the encoder features of steps seen before
     cache_steps: int | None = None  # steps kept; default T_o + 1 (room for one prefetched step)
     exact: bool = False  # bitwise the naive path: fp32, the decoder modules as they are, no compile
-    compile: bool = False  # torch.compile the encoder and the denoising step
+    # Parts to torch.compile: "encoder", "denoiser". Measured here (1 thread, bf16 encoder): the
+    # paper's ViT 1.4x faster; the denoiser 1.2x faster at 256 wide in fp32, 1.6x slower at 768 in bf16.
+    compile: tuple[str, ...] = ()
     cuda_graphs: bool = True  # replay the denoiser from a CUDA graph (CUDA only)
 
     def __post_init__(self) -> None:
@@ -75,6 +80,11 @@ class InferenceConfig:
             raise ValueError(f"num_inference_steps must be >= 1 or None, got {self.num_inference_steps}")
         if self.cache_steps is not None and self.cache_steps < 1:
             raise ValueError(f"cache_steps must be >= 1 or None, got {self.cache_steps}")
+        if isinstance(self.compile, str):
+            object.__setattr__(self, "compile", tuple(p for p in self.compile.split(",") if p))
+        unknown = sorted(set(self.compile) - set(COMPILABLE))
+        if unknown:
+            raise ValueError(f"compile parts must be among {list(COMPILABLE)}, got {unknown}")
         if self.exact and (self.precision is Precision.BF16 or self.compile):
             raise ValueError(
                 f"exact=True means fp32 without compile; got precision={self.precision.value}, compile={self.compile}"
@@ -112,8 +122,8 @@ class EngineStats:
     steps_encoded: int = 0  # observation steps (each B x N_cam images) that went through the encoder
     steps_reused: int = 0  # steps taken from the feature cache
     images_encoded: int = 0
-    encode_s: list[float] = field(default_factory=list)  # per call: features and memory
-    denoise_s: list[float] = field(default_factory=list)  # per call: the sampling loop
+    encode_s: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_KEPT))  # per call: features, memory
+    denoise_s: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_KEPT))  # per call: sampling loop
 
 
 @dataclass(eq=False)  # identity, not tensor comparison
@@ -143,7 +153,8 @@ class InferenceEngine:
         exact = self.config.exact
         self.encoder_bf16 = not exact and use_bf16(self.config.precision, device)
         self.decoder_bf16 = not exact and use_bf16(self.config.precision, device, policy.cfg.policy.d_model)
-        self.graphs = self.config.cuda_graphs and device.type == "cuda" and not self.config.compile
+        compile_parts = set(self.config.compile)
+        self.graphs = self.config.cuda_graphs and device.type == "cuda" and "denoiser" not in compile_parts
         self.cached_kv = not exact and device.type != "cuda"  # on a GPU the graph replay is what pays
         # Convolutional encoders run 1.3-1.7x faster on channels-last tensors here (a copy: the policy
         # itself stays as it is).
@@ -158,11 +169,11 @@ class InferenceEngine:
         self._kv: CachedKVDenoiser | None = None
         if self.cached_kv:
             dtype = torch.bfloat16 if self.decoder_bf16 else None
-            self._kv = CachedKVDenoiser(policy, dtype=dtype, compile=self.config.compile)
-        if self.config.compile:
+            self._kv = CachedKVDenoiser(policy, dtype=dtype, compile="denoiser" in compile_parts)
+        if "encoder" in compile_parts:
             self._backbone = torch.compile(encoder, dynamic=False)
-            if not self.cached_kv:
-                self._denoise = torch.compile(policy.denoise, dynamic=False)
+        if "denoiser" in compile_parts and not self.cached_kv:
+            self._denoise = torch.compile(policy.denoise, dynamic=False)
         self._graphs: dict[tuple, _DenoiseGraph] = {}
 
     # ---- facts ----------------------------------------------------------------------------------------
@@ -178,7 +189,7 @@ class InferenceEngine:
             "exact": self.config.exact,
             "cached_kv_denoiser": self.cached_kv,
             "channels_last": self.channels_last,
-            "compile": self.config.compile,
+            "compile": list(self.config.compile),
             "cuda_graphs": self.graphs,
             "num_inference_steps": self.num_inference_steps,
             "device": str(self.device),
@@ -196,7 +207,9 @@ class InferenceEngine:
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        n_steps = self.policy.inference_steps(num_inference_steps or self.num_inference_steps)
+        n_steps = self.policy.inference_steps(
+            self.num_inference_steps if num_inference_steps is None else num_inference_steps
+        )
         # Not inference_mode (the runner calls under it): autocast keeps its cast weights between the
         # denoiser calls only outside it (the paper's 16 steps: 0.41 s against 0.64 s, measured here).
         with self._lock, torch.inference_mode(False), torch.no_grad():

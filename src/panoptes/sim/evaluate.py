@@ -80,7 +80,8 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
 
     loaded = load_policy(spec)
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
-    # The deployment path: rolling feature cache (21 images a call, not 42), bf16 where the CPU has AMX.
+    # The deployment path (bf16 where the CPU has AMX, cached cross-attention K/V, rolling feature cache).
+    # The cache only saves encoding when consecutive calls share a step; with T_a=8 they rarely do.
     return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink
 
 

@@ -1,0 +1,97 @@
+"""Smoke test of every ``panoptes bench`` subcommand at tiny sizes: each prints valid JSON figure lines
+with the median, spread, repeats, machine, threads and configuration, and the baseline where asked.
+Real figures come from the commands themselves (README, Benchmarks), never from tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from panoptes.cli.main import main
+
+EXPERIMENT = str(Path(__file__).resolve().parents[1] / "experiments" / "sweep" / "whole_body.yaml")
+TINY = [
+    "encoder.name=tiny-cnn",
+    "observation.variant=neck",
+    "policy.n_layers=1",
+    "policy.d_model=32",
+    "policy.n_heads=2",
+    "policy.d_ff=64",
+    "policy.image_dim=16",
+    "diffusion.inference_steps=2",
+    "data.num_workers=0",
+]
+KEYS = {"bench", "figure", "unit", "median", "q1", "q3", "min", "max", "repeats", "machine", "threads", "config"}
+
+
+def figures(capsys, *argv: str) -> list[dict]:
+    assert main(["bench", *argv, "--experiment", EXPERIMENT, "--threads", "1", *TINY]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
+    records = [json.loads(line) for line in lines]  # every stdout line is one JSON figure
+    assert records, "the bench printed no figure"
+    for r in records:
+        assert KEYS <= set(r), f"missing {KEYS - set(r)} in {r}"
+        assert r["bench"] == argv[0] and r["q1"] <= r["median"] <= r["q3"] and r["repeats"] >= 1
+        assert r["machine"]["cores"] >= 1 and r["threads"] == 1
+    return records
+
+
+def variants(records: list[dict], figure: str) -> set[str]:
+    return {r.get("variant") for r in records if r["figure"] == figure}
+
+
+def test_bench_inference(capsys):
+    records = figures(capsys, "inference", "--baseline", "--repeats", "2", "--frame-size", "24x32")
+    assert variants(records, "chunk_s") == {"engine", "baseline"}
+    engine = next(r for r in records if r.get("variant") == "engine")
+    assert engine["ratio"]["speedup_vs_baseline"] > 0 and engine["extra"]["images_encoded_per_call"] == 4
+
+
+def test_bench_train(capsys):
+    argv = ["train", "--baseline", "--ema-compare", "--jitter-variants", "1", "--batch-size", "2", "--repeats", "1"]
+    records = figures(capsys, *argv, "--image-size", "32", "--no-isolate")
+    assert variants(records, "samples_per_s") == {"cache", "cache-ema-whole", "cache-jitter1", "baseline"}
+    assert variants(records, "cache_build_images_per_s") == {"clean", "jitter1"}
+    assert any(r["figure"] == "ema_fix_step_s" for r in records)
+    whole, ours = (
+        next(r for r in records if r["figure"] == "ema_update_s" and r["variant"] == v)
+        for v in ("cache-ema-whole", "cache")
+    )
+    assert (
+        ours["extra"]["elements_averaged"] < whole["extra"]["elements_averaged"]
+    )  # the frozen encoder is not averaged
+
+
+def test_bench_data(capsys):
+    argv = ["data", "--baseline", "--repeats", "1", "--episodes", "2", "--steps", "20", "--image-size", "32"]
+    records = figures(capsys, *argv, "--batch-size", "4", "--workers", "0", "--memory", "--no-isolate")
+    assert variants(records, "samples_per_s") == {"raw", "reader", "loader-w0"}
+    assert len([r for r in records if r["figure"] == "peak_memory_mb"]) == 2  # two dataset sizes
+
+
+def test_bench_fk(capsys):
+    records = figures(capsys, "fk", "--baseline", "--repeats", "2", "--configs", "50")
+    assert variants(records, "seconds_per_config") == {"batched", "inference-call", "per-config"}
+
+
+def test_bench_sim(capsys):
+    pytest.importorskip("mujoco")
+    argv = ["sim", "--baseline", "--repeats", "2", "--size", "16", "--episodes", "1", "--episode-seconds", "0.5"]
+    records = figures(capsys, *argv)
+    assert variants(records, "control_step_s") == {"step+render", "physics", "render", "render-per-camera"}
+    assert variants(records, "control_loop_hz") == {"engine-async", "naive-sync"}
+    assert variants(records, "collect_episodes_per_min") == {"expert"}
+
+
+def test_bench_all_lists_the_standard_set():
+    from panoptes.cli.bench import standard_set
+    from panoptes.cli.main import build_parser
+
+    names = [argv[0] for argv in standard_set()]
+    assert set(names) == {"inference", "train", "data", "sim", "fk"}
+    assert all("--baseline" in argv for argv in standard_set())
+    parser = build_parser()
+    for argv in standard_set():  # every line of `make bench` parses
+        assert parser.parse_args(["bench", *argv]).bench_command == argv[0]
