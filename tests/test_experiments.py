@@ -29,7 +29,13 @@ def test_experiment_loads_and_builds(path):
     cfg = load_experiment(path)
     assert isinstance(cfg, ExperimentConfig) and cfg.task == path.parent.name
     # Build cheaply: shrink the decoder; the encoder/pose/variant choices are what we check here.
-    cfg.policy.n_layers, cfg.policy.d_model, cfg.policy.n_heads, cfg.policy.d_ff, cfg.policy.image_dim = 1, 64, 4, 64, 32
+    cfg.policy.n_layers, cfg.policy.d_model, cfg.policy.n_heads, cfg.policy.d_ff, cfg.policy.image_dim = (
+        1,
+        64,
+        4,
+        64,
+        32,
+    )
     if cfg.encoder.name in ("clip-vit-b16", "dino-vit-b16"):
         cfg.encoder.name = "tiny-cnn"
     info = describe(cfg)

@@ -54,7 +54,11 @@ def fk64(robot):
 
 
 def test_description_counts(robot):
-    assert robot.n_joints == 9 and len(robot.body_cameras) == 21 and [c.name for c in robot.external_cameras] == ["top_down"]
+    assert (
+        robot.n_joints == 9
+        and len(robot.body_cameras) == 21
+        and [c.name for c in robot.external_cameras] == ["top_down"]
+    )
     assert np.allclose(robot.joint_limits, [[-np.pi / 2, np.pi / 2]] * 9)
 
 
@@ -90,12 +94,11 @@ def independent_fk(q, link, pos, R):
 
 def test_bent_pose_matches_independent_computation(robot, fk64):
     rng = np.random.default_rng(0)
-    table = parse_table()
     links = [c.link for c in robot.body_cameras]
     for _ in range(3):
         q = rng.uniform(-1.5, 1.5, size=9)
         m = fk64.matrices(torch.tensor(q)).numpy()
-        for k, (pos, R) in enumerate(table):
+        for k in range(len(links)):
             ref = independent_fk(q, links[k], robot.body_cameras[k].position, robot.body_cameras[k].rotation_matrix)
             assert np.abs(m[k, :3, 3] - ref[:3, 3]).max() < 1e-6
             assert np.abs(m[k, :3, :3] - ref[:3, :3]).max() < 1e-6

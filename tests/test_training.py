@@ -36,12 +36,19 @@ TINY = [
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
-    write_synthetic_dataset(root, get_robot("robopanoptes"), n_episodes=4, steps=12, image_size=32, cameras=CAMERAS, seed=0, val_every=2)
+    write_synthetic_dataset(
+        root, get_robot("robopanoptes"), n_episodes=4, steps=12, image_size=32, cameras=CAMERAS, seed=0, val_every=2
+    )
     return root
 
 
 def tiny_cfg(tmp_path, dataset, *extra):
-    overrides = [*TINY, f"data.path={dataset}", f"output_dir={tmp_path / 'runs'}", f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"]
+    overrides = [
+        *TINY,
+        f"data.path={dataset}",
+        f"output_dir={tmp_path / 'runs'}",
+        f"tracking.uri=sqlite:///{tmp_path}/mlflow.db",
+    ]
     return load_experiment(EXPERIMENTS / "sweep" / "whole_body.yaml", overrides + list(extra))
 
 
@@ -51,7 +58,9 @@ def test_train_logs_to_mlflow_and_checkpoint_loads(tmp_path, dataset, feature_ca
 
     from panoptes.training.fit import train
 
-    cfg = tiny_cfg(tmp_path, dataset, f"data.feature_cache={str(feature_cache).lower()}", f"data.cache_dir={tmp_path}/cache")
+    cfg = tiny_cfg(
+        tmp_path, dataset, f"data.feature_cache={str(feature_cache).lower()}", f"data.cache_dir={tmp_path}/cache"
+    )
     result = train(cfg)
     assert result.steps == 4 and result.checkpoint.exists()
     assert "val/loss" in result.metrics and "val/action_mse" in result.metrics

@@ -14,19 +14,19 @@ import dataclasses
 import types
 import typing
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 
-class BlinkMode(str, Enum):
+class BlinkMode(StrEnum):
     MASK = "mask"  # attention key-padding mask: the runtime's input for a failed camera
     BLACK = "black"  # the paper's black-image dropout (pose token kept)
 
 
-class SchedulerKind(str, Enum):
+class SchedulerKind(StrEnum):
     DDIM = "ddim"
     DDPM = "ddpm"
 
@@ -113,7 +113,9 @@ class DiffusionConfig:
         _choice(self.beta_schedule, ["linear", "scaled_linear", "squaredcos_cap_v2"], "diffusion.beta_schedule")
         _choice(self.prediction_type, ["epsilon", "sample", "v_prediction"], "diffusion.prediction_type")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}")
+            raise ValueError(
+                f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
+            )
 
 
 @dataclass(kw_only=True)
@@ -224,6 +226,7 @@ class ExperimentConfig:
 
 # ---- building dataclasses from plain data ----------------------------------------------------------
 
+
 def to_plain(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
         return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
@@ -299,6 +302,7 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
 
 
 # ---- YAML deltas -------------------------------------------------------------------------------------
+
 
 def deep_merge(base: dict, delta: dict) -> dict:
     out = copy.deepcopy(base)

@@ -77,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     result = train(cfg)
     timings["train_s"] = time.perf_counter() - t
-    print(f"checkpoint: {result.checkpoint}  ({result.steps} steps, {result.metrics.get('train/steps_per_s', 0):.2f} steps/s)")
+    print(
+        f"checkpoint: {result.checkpoint}  ({result.steps} steps, {result.metrics.get('train/steps_per_s', 0):.2f} steps/s)"
+    )
 
     t = stage("3/3 evaluate closed-loop: policy, expert (upper bound), do-nothing (lower bound)")
     rows = []
@@ -100,14 +102,23 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "timings": timings,
         "checkpoint": str(result.checkpoint),
-        "mlflow": {"uri": args.mlflow_uri, "train_run": result.mlflow_run_id, "experiments": ["panoptes-demo", "panoptes-demo-eval"]},
-        "results": [{k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")} for r in rows],
+        "mlflow": {
+            "uri": args.mlflow_uri,
+            "train_run": result.mlflow_run_id,
+            "experiments": ["panoptes-demo", "panoptes-demo-eval"],
+        },
+        "results": [
+            {k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")}
+            for r in rows
+        ],
         "train_metrics": result.metrics,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"\ncheckpoint:   {result.checkpoint}")
-    print(f"MLflow:       {args.mlflow_uri}, experiments 'panoptes-demo' (training run {result.mlflow_run_id}) and 'panoptes-demo-eval'")
-    print(f"              look at them with: make mlflow-ui   (http://127.0.0.1:5000)")
+    print(
+        f"MLflow:       {args.mlflow_uri}, experiments 'panoptes-demo' (training run {result.mlflow_run_id}) and 'panoptes-demo-eval'"
+    )
+    print("              look at them with: make mlflow-ui   (http://127.0.0.1:5000)")
     print(f"contact sheets and result JSON: {Path(args.out) / 'eval'}")
     print(f"summary:      {out / 'summary.json'}")
     print("wall time:    " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()))
@@ -120,7 +131,10 @@ def print_table(rows: list[dict], scenarios: list[str]) -> None:
     print("\n| policy | " + " | ".join(scenarios) + " |")
     print("|---|" + "---|" * len(scenarios))
     for v in variants:
-        cells = [f"{by[(v, s)]['score_mean']:.3f} ± {by[(v, s)]['score_std']:.3f}" if (v, s) in by else "-" for s in scenarios]
+        cells = [
+            f"{by[(v, s)]['score_mean']:.3f} ± {by[(v, s)]['score_std']:.3f}" if (v, s) in by else "-"
+            for s in scenarios
+        ]
         print(f"| {v} | " + " | ".join(cells) + " |")
 
 

@@ -9,13 +9,13 @@ just above the last joint, which is what "neck" most plausibly names on a snake 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 from panoptes.catalogue import observations
 from panoptes.robot.description import RobotDescription
 
 
-class PoseSource(str, Enum):
+class PoseSource(StrEnum):
     FK = "fk"  # from forward kinematics of the current joint angles
     STATIC = "static"  # fixed in the world (external cameras)
 

@@ -8,8 +8,8 @@ free of side effects.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
 import importlib
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from typing import Generic, TypeVar
 

@@ -9,7 +9,12 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an experiment: panoptes train --experiment FILE [key=value ...]")
     p.add_argument("--experiment", required=True, help="experiments/<task>/<variant>.yaml")
-    p.add_argument("--profile", action="append", default=[], help="a compute profile merged after base.yaml, e.g. experiments/cpu.yaml")
+    p.add_argument(
+        "--profile",
+        action="append",
+        default=[],
+        help="a compute profile merged after base.yaml, e.g. experiments/cpu.yaml",
+    )
     p.add_argument("overrides", nargs="*", help="config overrides such as data.path=data/sweep train.max_steps=100")
     p.set_defaults(func=run_train)
 

@@ -9,7 +9,6 @@ or lag behind, it is rebuilt from the per-episode sidecar files on the next open
 
 from __future__ import annotations
 
-
 import json
 import os
 import tempfile
@@ -99,9 +98,7 @@ class EpisodeRecorder:
             raise RuntimeError(f"episode {self.episode_id} is already committed or discarded")
         w = self.writer
         if step.episode_id != self.episode_id or step.index != len(self._joints):
-            raise ValueError(
-                f"expected step {self.episode_id}/{len(self._joints)}, got {step.episode_id}/{step.index}"
-            )
+            raise ValueError(f"expected step {self.episode_id}/{len(self._joints)}, got {step.episode_id}/{step.index}")
         names = [f.camera for f in step.frames]
         if names != list(w.cameras):
             raise ValueError(f"step frames must be the writer's cameras in order {list(w.cameras)}, got {names}")
@@ -294,7 +291,7 @@ def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
         )
     manifest = json.loads(path.read_text())
     if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(f"{path}: schema_version {manifest.get('schema_version')!r}, this panoptes reads {SCHEMA_VERSION}")
+        raise ValueError(
+            f"{path}: schema_version {manifest.get('schema_version')!r}, this panoptes reads {SCHEMA_VERSION}"
+        )
     return manifest
-
-

@@ -63,7 +63,9 @@ class CameraKinematics(torch.nn.Module):
     def matrices(self, joints: torch.Tensor) -> torch.Tensor:
         """(..., J) -> (..., N_cam, 4, 4) homogeneous camera frames in the base frame."""
         if joints.shape[-1] != self.n_joints:
-            raise ValueError(f"expected {self.n_joints} joint angles in the last dimension, got shape {tuple(joints.shape)}")
+            raise ValueError(
+                f"expected {self.n_joints} joint angles in the last dimension, got shape {tuple(joints.shape)}"
+            )
         lead = joints.shape[:-1]
         flat = joints.reshape(-1, self.n_joints)
         if flat.dtype != self._chain.dtype or flat.device != self._chain.device:

@@ -5,8 +5,8 @@ Numbers from ../shared/docs/robot.md (joint table and camera table at the home p
 
 from __future__ import annotations
 
-from panoptes.robot.description import Camera, Joint, RobotDescription
 from panoptes.catalogue import robots
+from panoptes.robot.description import Camera, Joint, RobotDescription
 
 _ANCHOR0 = 0.0305
 _SPACING = 0.0475
@@ -35,6 +35,7 @@ def _body_camera_table() -> list[Camera]:
         ("head_left", _HEAD, (0.0086, -0.0180, 0.4300), _R_LEFT),
         ("head_right", _HEAD, (0.0086, 0.0180, 0.4300), _R_RIGHT),
     ]
+
     # Side cameras sit 0.0251 m above the joint they ride on, 0.0184 m off the centre line.
     def z(link: int) -> float:
         return round(_ANCHOR0 + _SPACING * (link - 1) + 0.0251, 4)

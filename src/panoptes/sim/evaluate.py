@@ -74,9 +74,8 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
         return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask"
     if spec in (EXPERT, DO_NOTHING):
         return spec, cfg.variant or spec, cfg.blink_mode or "mask"
-    from panoptes.training.checkpoint import load_policy
-
     from panoptes.runtime.inference import InferenceEngine
+    from panoptes.training.checkpoint import load_policy
 
     loaded = load_policy(spec)
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")

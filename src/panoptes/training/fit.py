@@ -60,7 +60,12 @@ def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | N
         experiment_name=t.experiment,
         run_name=t.run_name or f"{cfg.name}-seed{cfg.train.seed}",
         tracking_uri=t.uri,
-        tags={"panoptes.experiment": cfg.name, "panoptes.task": cfg.task, "panoptes.run_dir": str(run_dir), **(tags or {})},
+        tags={
+            "panoptes.experiment": cfg.name,
+            "panoptes.task": cfg.task,
+            "panoptes.run_dir": str(run_dir),
+            **(tags or {}),
+        },
         log_model=False,
         artifact_location=artifact_location(t.uri),
     )
