@@ -141,7 +141,9 @@ class Slot:
             image = np.empty(self.shape, np.uint8) if out is None else out
             np.copyto(image, self.images[n % 2])
             seq, timestamp, flags = int(hdr["seq"][0]), float(hdr["timestamp"][0]), int(hdr["flags"][0])
-            if int(hdr["lock"][0]) == before:
+            # seq == n: the buffer still holds the frame `latest` named. A newer frame may already sit in
+            # it before `latest` says so; returning that one could make the next read go backwards.
+            if int(hdr["lock"][0]) == before and seq == n:
                 return SlotFrame(image, seq, timestamp, flags)
         raise TornRead(f"the frame kept changing under {attempts} reads")
 
