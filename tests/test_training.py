@@ -96,8 +96,7 @@ def test_ema_weights_are_what_the_checkpoint_holds(tmp_path, dataset):
     ckpt = read_checkpoint(result.checkpoint)
     # Lightning's EMA callback keeps the raw weights beside the averaged ones; they must differ.
     raw = ckpt.get("current_model_state")
-    if raw is None:
-        pytest.skip("the checkpoint was written after training ended (average copied into the model)")
+    assert raw is not None, "the checkpoint must be written while the EMA callback is active"
     key = "policy.transformer.head.weight"
     assert not torch.equal(raw[key], ckpt["state_dict"][key])
 
