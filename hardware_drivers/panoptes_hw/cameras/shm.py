@@ -89,6 +89,7 @@ class Slot:
         self.buffers = [np.ndarray((1,), BUFFER_HEADER, buffer=buf, offset=o) for o in lay.buffers]
         self.images = [np.ndarray(lay.shape, np.uint8, buffer=buf, offset=o) for o in lay.images]
         self.shape = lay.shape
+        self._last_read = -1  # this reader's newest returned seq
 
     def get(self, field: str) -> float:
         return self.header[field][0]
@@ -141,9 +142,11 @@ class Slot:
             image = np.empty(self.shape, np.uint8) if out is None else out
             np.copyto(image, self.images[n % 2])
             seq, timestamp, flags = int(hdr["seq"][0]), float(hdr["timestamp"][0]), int(hdr["flags"][0])
-            # seq == n: the buffer still holds the frame `latest` named. A newer frame may already sit in
-            # it before `latest` says so; returning that one could make the next read go backwards.
-            if int(hdr["lock"][0]) == before and seq == n:
+            # A newer frame than `latest` may already sit in the buffer; returning it is fine, but the next
+            # read must then not go back to `latest`: never hand out an older frame than the last one.
+            # (A drop of more than 2 is a restarted capture process counting afresh, not this race.)
+            if int(hdr["lock"][0]) == before and not (self._last_read - 2 <= seq < self._last_read):
+                self._last_read = seq
                 return SlotFrame(image, seq, timestamp, flags)
         raise TornRead(f"the frame kept changing under {attempts} reads")
 
