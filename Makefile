@@ -60,7 +60,7 @@ demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, eva
 
 .PHONY: ablations
 ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TASK=sweep SEEDS="0 1"
-	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS)
+	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) $(if $(MINUTES),--minutes $(MINUTES))
 	$(PANOPTES) report
 
 .PHONY: bench

@@ -149,3 +149,22 @@ def test_ddp_two_cpu_ranks_see_every_window_exactly_once(tmp_path):
 
 if __name__ == "__main__":
     worker(sys.argv[1], sys.argv[2])
+
+
+def test_one_run_folder_for_all_ranks(tmp_path, monkeypatch):
+    """Rank 0 makes the run folder and exports it; the ranks it launches reuse it and write nothing."""
+    from panoptes.config import load_experiment
+    from panoptes.training.fit import RUN_DIR_ENV, resolve_run_dir
+
+    experiments = Path(__file__).resolve().parents[1] / "experiments"
+    cfg = load_experiment(experiments / "sweep" / "whole_body.yaml", [f"output_dir={tmp_path}"])
+    for var in ("RANK", "NODE_RANK", "LOCAL_RANK", RUN_DIR_ENV):
+        monkeypatch.delenv(var, raising=False)
+    run_dir, owner = resolve_run_dir(cfg)
+    assert owner and run_dir.is_dir() and os.environ[RUN_DIR_ENV] == str(run_dir.resolve())
+    monkeypatch.setenv("LOCAL_RANK", "1")  # what Lightning's launcher gives the second process
+    assert resolve_run_dir(cfg) == (run_dir.resolve(), False)
+    monkeypatch.delenv(RUN_DIR_ENV)
+    other, owner = resolve_run_dir(cfg)  # a rank started without the folder: it makes none
+    assert not owner and not other.exists()
+    assert sorted(p.name for p in (tmp_path / cfg.name).iterdir()) == [run_dir.name]

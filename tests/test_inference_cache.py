@@ -174,3 +174,63 @@ def test_fast_path_stays_within_rounding_and_bf16_only_where_it_helps(policy):
     got = bf16.predict_action(obs, generator=torch.Generator().manual_seed(0))
     assert got.dtype == torch.float32 and torch.isfinite(got).all()
     assert (got - ref).abs().max() < 0.1  # bf16 rounding, radians; the bench reports the paper model's figure
+
+
+class _Stepper:
+    """A clock, frame source and joint source whose frames change at every observation tick."""
+
+    def __init__(self, policy: WholeBodyPolicy, clock=None) -> None:
+        from panoptes.runtime.interfaces import Frame, JointState
+
+        self._frame, self._state = Frame, JointState
+        self.t = 0.0
+        self.clock = clock or self
+        self.camera_names = list(policy.camera_names)
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+    def latest_frames(self):
+        t = self.clock.now()
+        seq = int(t * 10)  # a new frame every 0.1 s
+        img = np.random.default_rng(seq).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+        return [self._frame(camera=c, timestamp=t, image=img, seq=seq) for c in self.camera_names]
+
+    def read_joints(self):
+        return self._state(timestamp=self.clock.now(), position=np.zeros(J))
+
+    def command_joints(self, target) -> None:
+        pass
+
+
+def _run(policy: WholeBodyPolicy, clock, duration: float, asynchronous: bool):
+    from panoptes.runtime.observer import ObservationAssembler
+    from panoptes.runtime.runner import ChunkRunner, RunnerConfig
+
+    engine = InferenceEngine(policy, InferenceConfig(exact=True))
+    robot = _Stepper(policy, clock)
+    clock = robot.clock
+    assembler = ObservationAssembler(robot, robot, policy.camera_names, policy.T_o, clock)
+    config = RunnerConfig(asynchronous=asynchronous, max_velocity=100)
+    runner = ChunkRunner(engine, assembler, robot, clock, ROBOT.joint_limits, config)
+    return engine, runner.run(duration)
+
+
+def test_runner_prefetches_so_each_chunk_call_encodes_only_the_newest_step(policy):
+    engine, stats = _run(policy, None, 3.2, asynchronous=False)
+    assert stats.chunks == 4 and stats.prefetches == 3  # T_a = 8 steps a chunk; each later one prefetched
+    # the first call encodes its one (padded) step; every later call only its newest step
+    assert engine.stats.steps_encoded == 1 + stats.prefetches + (stats.chunks - 1)
+    assert engine.stats.steps_reused == stats.chunks
+    assert engine.stats.images_encoded == policy.n_cameras * engine.stats.steps_encoded
+
+
+def test_asynchronous_runner_prefetches_on_the_inference_thread(policy):
+    from panoptes.runtime.runner import WallClock
+
+    engine, stats = _run(policy, WallClock(), 1.8, asynchronous=True)
+    assert stats.chunks >= 2 and stats.prefetches >= 1
+    assert engine.stats.steps_reused >= stats.prefetches

@@ -2,7 +2,11 @@
 
 For each variant (whole_body, top_down, head, neck, resnet_scratch, no_pose, no_blink for sweep) and
 each seed: train ``experiments/<task>/<variant>.yaml`` under the cpu compute profile, then evaluate the
-checkpoint closed-loop on each scenario. Training runs go to the MLflow experiment
+checkpoint closed-loop on each scenario. On this 2-core CPU every training run gets the same
+wall-clock budget (``--minutes``, Lightning's Timer; the cpu profile's epoch cap still applies), so
+the variants are compared at equal compute, and the sweep matrix runs on the ``sweep-easy`` scene by
+default (the demo's scene: 8 blocks, no shelf); ``--sim-task sweep`` runs the paper's 24-block scene.
+Training runs go to the MLflow experiment
 ``panoptes-ablations-<task>``, evaluations to ``panoptes-eval`` (tagged with variant and seed), where
 ``panoptes report`` groups them: mean and spread over seeds per variant and scenario, with the expert
 and do-nothing reference rows.
@@ -16,6 +20,10 @@ import sys
 from pathlib import Path
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+DEFAULT_SIM_TASK = {"sweep": "sweep-easy"}  # what trains to a working policy in minutes on 2 cores
+# Under the cpu profile, a variant that trains its encoder on raw frames (no feature cache) gets a
+# smaller batch: 64 windows x 42 frames through a ResNet-34 would need tens of GB of activations.
+CPU_PROFILE_ADJUST = {"resnet_scratch": ["data.batch_size=8"]}
 VARIANTS = {
     "sweep": ["whole_body", "top_down", "head", "neck", "resnet_scratch", "no_pose", "no_blink"],
     "unbox": ["whole_body", "top_down", "head", "no_pose", "no_blink"],
@@ -28,9 +36,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--task", default="sweep", choices=sorted(VARIANTS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
-    p.add_argument("--sim-task", default=None, help="simulator task (default: the experiment task)")
-    p.add_argument("--episodes", type=int, default=24, help="demonstrations to collect when the dataset is missing")
+    p.add_argument("--sim-task", default=None, help="simulator task (default: sweep-easy for sweep, else the task)")
+    p.add_argument("--episodes", type=int, default=16, help="demonstrations to collect when the dataset is missing")
     p.add_argument("--eval-episodes", type=int, default=3)
+    p.add_argument("--minutes", type=float, default=5.0, help="wall-clock training budget per run (0: none)")
+    p.add_argument("--workers", type=int, default=2, help="collection processes")
     p.add_argument("--scenarios", nargs="+", default=["nominal", "camera-dropout"])
     p.add_argument("--size", type=int, default=96)
     p.add_argument("--profile", default=str(EXPERIMENTS / "cpu.yaml"))
@@ -48,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig, evaluate
     from panoptes.training.fit import train
 
-    sim_task = args.sim_task or args.task
+    sim_task = args.sim_task or DEFAULT_SIM_TASK.get(args.task, args.task)
     variants = args.variants or VARIANTS[args.task]
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
@@ -56,7 +66,13 @@ def main(argv: list[str] | None = None) -> int:
     data = Path("data") / f"ablations-{sim_task}"
     if not (data / "manifest.json").exists():
         print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
-        collect(CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size))
+        summary = collect(
+            CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size,
+                          workers=args.workers)
+        )  # fmt: skip
+        if summary.interrupted:
+            print("interrupted during collection; the completed episodes are kept", file=sys.stderr)
+            return 130
 
     def run_eval(spec: str, label: str, scenario: str, seed: int | None) -> None:
         r = evaluate(
@@ -70,13 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     for scenario in args.scenarios:
         for ref in (EXPERT, DO_NOTHING):
             run_eval(ref, ref, scenario, None)
+    budget = [f"train.max_minutes={args.minutes}"] if args.minutes > 0 else []
+    adjust = CPU_PROFILE_ADJUST if Path(args.profile).resolve() == (EXPERIMENTS / "cpu.yaml").resolve() else {}
     for variant in variants:
         for seed in args.seeds:
             cfg = load_experiment(
                 EXPERIMENTS / args.task / f"{variant}.yaml",
                 [f"task={sim_task}", f"data.path={data}", f"train.seed={seed}", f"tracking.uri={args.mlflow_uri}",
                  f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={args.out}/runs",
-                 "train.progress_bar=false", *args.overrides],
+                 "train.progress_bar=false", *budget, *adjust.get(variant, []), *args.overrides],
                 profiles=[args.profile],
             )  # fmt: skip
             result = train(cfg, tags={"panoptes.variant": variant, "panoptes.seed": str(seed)})

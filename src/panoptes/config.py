@@ -180,6 +180,7 @@ class DataConfig:
 class TrainConfig:
     max_epochs: int = 100
     max_steps: int = -1
+    max_minutes: float | None = None  # wall-clock budget of the fit (Lightning's Timer); None: no limit
     seed: int = 0
     accelerator: str = "auto"
     devices: int | str = "auto"
@@ -191,6 +192,10 @@ class TrainConfig:
     log_every_n_steps: int = 10
     gradient_clip: float | None = None
     progress_bar: bool = True
+
+    def __post_init__(self) -> None:
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"train.max_minutes must be > 0 or null, got {self.max_minutes}")
 
 
 @dataclass(kw_only=True)

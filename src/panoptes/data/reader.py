@@ -246,22 +246,24 @@ def decode_jpeg(data: bytes) -> np.ndarray | None:
 
 
 def _decode_step(src: EpisodeSource, raw: _Raw, cameras: Sequence[str], hw: tuple[int, int] | None) -> np.ndarray:
-    """(N_cam, H, W, 3) for one step; raises CorruptSampleError naming the camera."""
+    """(N_cam, H, W, 3) for one step; raises CorruptSampleError naming the camera. Each JPEG is
+    decoded once and converted to RGB straight into its slot of the step's array (no extra copy)."""
+    cv2 = _cv2()
     out: np.ndarray | None = None
     for c, name in enumerate(cameras):
-        img = decode_jpeg(raw.jpegs[name])
-        if img is None:
+        bgr = cv2.imdecode(np.frombuffer(raw.jpegs[name], np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
             raise CorruptSampleError(src.path, raw.key, f"camera {name!r}: JPEG does not decode")
         want = hw if out is None else out.shape[1:3]
-        if want is not None and img.shape[:2] != tuple(want):
+        if want is not None and bgr.shape[:2] != tuple(want):
             raise CorruptSampleError(
                 src.path,
                 raw.key,
-                f"camera {name!r} is {img.shape[0]}x{img.shape[1]}, the other images are {want[0]}x{want[1]} (batches need one size)",
+                f"camera {name!r} is {bgr.shape[0]}x{bgr.shape[1]}, the other images are {want[0]}x{want[1]} (batches need one size)",
             )
         if out is None:
-            out = np.empty((len(cameras), *img.shape), np.uint8)  # (N_cam, H, W, 3)
-        out[c] = img
+            out = np.empty((len(cameras), *bgr.shape), np.uint8)  # (N_cam, H, W, 3)
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[c])
     assert out is not None
     return out
 

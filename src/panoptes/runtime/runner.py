@@ -6,6 +6,9 @@ The actions are spaced at the observation rate (10 Hz, as recorded) and executed
 - inference can run beside execution (``asynchronous=True``): the next chunk is requested before the
   current one ends and, when it arrives, execution joins it at the current time, skipping the actions
   whose time has passed (they were planned from an older observation);
+- a policy with ``prefetch(obs)`` (the ``InferenceEngine``) is handed the observation step(s) the next
+  chunk will need besides the newest one, at the observation tick(s) before that chunk is due (on the
+  inference thread when asynchronous): the chunk call then encodes only the newest step;
 - every target is clamped to the joint limits and to a maximum joint speed;
 - ``estop`` is polled every control tick; when it returns True the runner holds the measured
   position, calls ``on_estop`` (the hardware layer turns torque off there) and stops.
@@ -76,6 +79,8 @@ class RunStats:
     skipped_ticks: int = 0  # control ticks missed because the loop ran late
     starved_ticks: int = 0  # ticks past the end of the current chunk with no new one yet
     velocity_limited: int = 0  # ticks where the speed limit clipped a target
+    prefetches: int = 0  # observation steps handed to ``policy.prefetch`` ahead of their chunk
+    prefetch_s: list[float] = field(default_factory=list)
     estopped: bool = False
 
 
@@ -138,6 +143,7 @@ class ChunkRunner:
         self._error: BaseException | None = None
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
+        self._end = float("inf")
 
     # ---- the loop ----------------------------------------------------------------------------------
     def run(self, duration_s: float, stop: Callable[[], bool] | None = None) -> RunStats:
@@ -145,6 +151,7 @@ class ChunkRunner:
         dt_c, dt_a = 1.0 / cfg.control_hz, 1.0 / cfg.action_hz
         clock = self.clock
         t0 = clock.now()
+        self._end = t0 + duration_s
         last = np.asarray(self.assembler.joints.read_joints().position, dtype=float)
         next_obs = t0
         chunk: _Chunk | None = None
@@ -164,12 +171,15 @@ class ChunkRunner:
                 break
             if stop is not None and stop():
                 break
-            if t >= next_obs - 1e-9:
+            observed = t >= next_obs - 1e-9
+            if observed:
                 self.assembler.sample()
                 next_obs += dt_a
                 while next_obs <= t:
                     next_obs += dt_a
             chunk = self._next_chunk(chunk, t, dt_a)
+            if observed:
+                self._maybe_prefetch(chunk, t, dt_a)
             now = clock.now()  # later than t when inference ran on this thread: act for the present
             target = self._target(chunk, max(t, now), dt_a)
             target = self._limit(target, last, dt_c)
@@ -201,6 +211,42 @@ class ChunkRunner:
         if t >= ends - lead and self._pending is None and (self._worker is None or not self._worker.is_alive()):
             self._request(self.assembler.history[-1].time, self.assembler.observation())
         return chunk
+
+    def _maybe_prefetch(self, chunk: _Chunk, t: float, dt_a: float) -> None:
+        """Encode this observation step ahead if the next chunk will use it but is not asked for yet."""
+        prefetch = getattr(self.policy, "prefetch", None)
+        T_o = getattr(self.policy, "T_o", 1)
+        if prefetch is None or T_o < 2:
+            return
+        due = chunk.start + self.T_a * dt_a  # when the next chunk is asked for (synchronous)
+        if self.config.asynchronous:
+            lead = (np.mean(self.stats.inference_s[-5:]) if self.stats.inference_s else 0.1) + dt_a
+            due -= lead
+        if not (due - (T_o - 1) * dt_a - 1e-9 <= t < due - 1e-9) or due >= self._end - 1e-9:
+            return
+        newest = {k: v[:, -1:] for k, v in self.assembler.observation().items()}  # (1, 1, ...): this step only
+        if not self.config.asynchronous:
+            self._run_prefetch(prefetch, newest)
+        elif self._pending is None and (self._worker is None or not self._worker.is_alive()):
+            self._worker = threading.Thread(
+                target=self._prefetch_worker, args=(prefetch, newest), name="panoptes-prefetch", daemon=True
+            )
+            self._worker.start()
+
+    def _run_prefetch(self, prefetch: Callable[[dict], None], obs: dict) -> None:
+        import torch
+
+        start = time.perf_counter()
+        with torch.inference_mode():
+            prefetch(policy_input(obs))
+        self.stats.prefetch_s.append(time.perf_counter() - start)
+        self.stats.prefetches += 1
+
+    def _prefetch_worker(self, prefetch: Callable[[dict], None], obs: dict) -> None:
+        try:
+            self._run_prefetch(prefetch, obs)
+        except BaseException as e:  # re-raised on the control thread
+            self._error = e
 
     def _infer_now(self) -> _Chunk:
         obs_time = self.assembler.history[-1].time

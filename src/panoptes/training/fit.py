@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +47,36 @@ def make_run_dir(cfg: ExperimentConfig) -> Path:
         n += 1
     run_dir.mkdir(parents=True)
     return run_dir
+
+
+RUN_DIR_ENV = "PANOPTES_RUN_DIR"
+
+
+def launch_rank() -> int:
+    """This process's global rank as the launcher set it (torchrun: RANK; Lightning's own launcher and
+    clusters: NODE_RANK and LOCAL_RANK); 0 for a single process."""
+    if os.environ.get("RANK"):
+        return int(os.environ["RANK"])
+    node, local = int(os.environ.get("NODE_RANK") or 0), int(os.environ.get("LOCAL_RANK") or 0)
+    return local if node == 0 else node * int(os.environ.get("LOCAL_WORLD_SIZE") or 1) + local
+
+
+def resolve_run_dir(cfg: ExperimentConfig) -> tuple[Path, bool]:
+    """-> (the run folder, whether this process owns it). One folder per run, not one per rank: rank 0
+    creates it and exports ``PANOPTES_RUN_DIR``, which the processes Lightning's DDP launcher starts
+    inherit. Set the variable yourself when a scheduler (torchrun, SLURM, several nodes) starts the ranks."""
+    given = os.environ.get(RUN_DIR_ENV)
+    owner = launch_rank() == 0
+    if given:
+        run_dir = Path(given)
+        if owner:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        return run_dir, owner
+    if not owner:  # started without rank 0's folder: do not make a second one, write nothing
+        return Path(cfg.output_dir) / cfg.name / f"rank{launch_rank()}-unset-{RUN_DIR_ENV}", False
+    run_dir = make_run_dir(cfg)
+    os.environ[RUN_DIR_ENV] = str(run_dir.resolve())
+    return run_dir, True
 
 
 def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | None = None):
@@ -88,8 +120,9 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
 
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     robot = get_robot(cfg.robot)
-    run_dir = make_run_dir(cfg)
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    run_dir, owner = resolve_run_dir(cfg)
+    if owner:
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
     system = PolicySystem(cfg, robot)
     datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder)
@@ -106,6 +139,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     trainer = pl.Trainer(
         max_epochs=cfg.train.max_epochs,
         max_steps=cfg.train.max_steps,
+        max_time=None if cfg.train.max_minutes is None else timedelta(minutes=cfg.train.max_minutes),
         accelerator=cfg.train.accelerator,
         devices=cfg.train.devices,
         strategy=cfg.train.strategy,
@@ -125,10 +159,14 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     if logger:
         logger.log_hyperparams(flatten(cfg.to_dict()))
     t0 = time.perf_counter()
-    trainer.fit(system, datamodule=datamodule)
+    try:
+        trainer.fit(system, datamodule=datamodule)
+    finally:
+        if owner and os.environ.get(RUN_DIR_ENV) == str(run_dir.resolve()):
+            del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
     seconds = time.perf_counter() - t0
     checkpoint = Path(ckpt_cb.best_model_path or ckpt_cb.last_model_path or run_dir / "checkpoints" / "last.ckpt")
-    if not checkpoint.exists():  # ModelCheckpoint saves at epoch ends; a max_steps stop mid-epoch still saves
+    if not checkpoint.exists():  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
         trainer.save_checkpoint(checkpoint)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
@@ -142,7 +180,8 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
         client.log_metric(run_id, "train/steps_per_s", metrics["train/steps_per_s"])
         client.log_artifact(run_id, str(run_dir / "config.yaml"))
         summary["mlflow"] = {"uri": cfg.tracking.uri, "experiment": cfg.tracking.experiment, "run_id": run_id}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if owner:
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return TrainResult(
         run_dir=run_dir,
         checkpoint=checkpoint,

@@ -4,7 +4,7 @@ The body lies flat on the table, curved so that its tip leads (a "leading spiral
 joint1. A leading spiral's surface faces inwards, so the blocks it meets slide along it towards the
 base, under the shelf as well as in the open, and gather in front of its inner part. At the end of the
 turn the body lies along the x axis and curls up completely: the curl closes around the gathered
-blocks and leaves them in the half of the zone next to it. Two half-turns cover the table; then the
+blocks and leaves them in the half of the zone next to it; the body then uncurls while it lifts. Two half-turns cover the table; then the
 expert reads the block positions (privileged state) and runs short sector sweeps for the ones left
 outside. Timing, curvature and landing headings are randomised.
 """
@@ -76,8 +76,11 @@ class SweepExpert(ScriptedExpert):
         for k in range(3):  # close from the base outwards, so the ring wraps the gathered blocks
             curl = tuple(c if i <= k else spiral[i] for i in range(3))
             yield Segment(flat_pose(side, end, curl), self.jitter(0.8), "scoop")
-        yield Segment(flat_pose(side, end), self.jitter(1.2), "uncurl")
-        yield Segment(flat_pose(side, end, lift=(1.5, 0, 0, 0)), self.jitter(0.8), "lift")
+        # Uncurl while lifting: the body leaves the gathered blocks from above, and it never passes back
+        # through the pose it had before the scoop (same joints, other phase). A policy that sees only
+        # the last 0.2 s could not tell "scooped already" from "about to scoop" there (measured: a
+        # policy trained on uncurl-then-lift demos skipped the scoop and lifted).
+        yield Segment(flat_pose(side, end, lift=(1.5, 0, 0, 0)), self.jitter(1.4), "lift")
         up = np.zeros_like(pre)
         up[1] = flat_pose(side, end)[1]
         up[2] = side * 1.5
