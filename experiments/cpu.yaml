@@ -27,6 +27,6 @@ optim:
   lr: 1.0e-3
   warmup_steps: 100
 train:
-  max_epochs: 30
+  max_epochs: 45
   limit_val_batches: 2       # sampled-action error runs the full denoising loop: keep validation short
   log_every_n_steps: 5

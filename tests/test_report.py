@@ -41,3 +41,15 @@ def test_report_table_and_chart(tmp_path):
     assert "| whole-body | 70.0 ± 10.0 (n=2) | 60.0 ± 10.0 (n=2) |" in md
     png = written["sweep"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_a_rerun_of_the_same_training_seed_replaces_the_older_evaluation(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    for train_seed, score in (("0", 0.2), ("1", 0.4), ("0", 0.6)):  # seed 0 evaluated twice: 0.6 is newer
+        result = fake_result("whole-body", "nominal", score, 100_000)
+        result["config"]["tags"] = {"panoptes.train_seed": train_seed}
+        log_to_mlflow(result, uri, "eval-test")
+    runs = read_runs(uri, "eval-test")
+    assert sorted(r.train_seed for r in runs) == ["0", "0", "1"]
+    c = table(runs)[("sweep", "whole-body", "nominal")]
+    assert c.n == 2 and np.isclose(c.mean, 0.5)

@@ -139,3 +139,27 @@ def test_parallel_collection_writes_the_same_episodes(tmp_path):
     assert a.committed == b.committed == 2
     np.testing.assert_allclose(sidecars(tmp_path / "a"), sidecars(tmp_path / "b"))
     assert validate_dataset(tmp_path / "b").ok
+
+
+def test_action_noise_perturbs_what_runs_but_records_the_expert_target():
+    from panoptes.sim.collect import ActionNoise, run_expert_episode
+    from panoptes.sim.env import SimConfig, SimRobot
+    from panoptes.sim.tasks import get_task
+
+    env = SimRobot(get_task("sweep-easy", episode_seconds=1.5), SimConfig(cameras=()))
+    clean, noisy = [], []
+    run_expert_episode(env, 0, clean.append, "e")
+    run_expert_episode(env, 0, noisy.append, "e", action_noise=0.05)
+    assert len(clean) == len(noisy) == 15
+    actions = lambda rs: np.array([r.action for r in rs])  # noqa: E731
+    joints = lambda rs: np.array([r.joints for r in rs])  # noqa: E731
+    np.testing.assert_allclose(actions(noisy), actions(clean), atol=1e-12)  # the label is the expert's
+    assert np.abs(joints(noisy) - joints(clean)).max() > 0.01  # ... the states are off its path
+    n = ActionNoise(9, 0.05, 0.4, 1 / 30, np.random.default_rng(0))
+    samples = np.array([n.step() for _ in range(30_000)])
+    assert abs(samples.std() - 0.05) < 0.005 and abs(samples.mean()) < 0.01
+    lag = int(0.4 * 30)  # correlation e^-1 after one correlation time
+    r = np.mean([np.corrcoef(samples[:-lag, j], samples[lag:, j])[0, 1] for j in range(9)])
+    assert abs(r - np.exp(-1)) < 0.08
+    with pytest.raises(ValueError, match="action_noise"):
+        CollectConfig(action_noise=-0.1)

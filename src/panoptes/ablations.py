@@ -19,6 +19,8 @@ import os
 import sys
 from pathlib import Path
 
+from panoptes.demo import DEMO_ACTION_NOISE
+
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 DEFAULT_SIM_TASK = {"sweep": "sweep-easy"}  # what trains to a working policy in minutes on 2 cores
 # Under the cpu profile, a variant that trains its encoder on raw frames (no feature cache) gets a
@@ -41,11 +43,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=3)
     p.add_argument("--minutes", type=float, default=5.0, help="wall-clock training budget per run (0: none)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--episode-seconds", type=float, default=None, help="shorter sim episodes (tests)")
+    p.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE, help="DART noise while collecting (rad)")
     p.add_argument("--scenarios", nargs="+", default=["nominal", "camera-dropout"])
     p.add_argument("--size", type=int, default=96)
     p.add_argument("--profile", default=str(EXPERIMENTS / "cpu.yaml"))
     p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
     p.add_argument("--out", default="outputs/ablations")
+    p.add_argument("--data", default=None, help="dataset folder (default data/ablations-<sim task>)")
     p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.max_epochs=5")
     return p.parse_args(argv)
 
@@ -63,12 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
-    data = Path("data") / f"ablations-{sim_task}"
+    task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+    data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
     if not (data / "manifest.json").exists():
         print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
         summary = collect(
             CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size,
-                          workers=args.workers)
+                          workers=args.workers, task_overrides=task_overrides, action_noise=args.action_noise)
         )  # fmt: skip
         if summary.interrupted:
             print("interrupted during collection; the completed episodes are kept", file=sys.stderr)
@@ -78,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         r = evaluate(
             spec,
             EvalConfig(task=sim_task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
-                       height=args.size, out_dir=str(Path(args.out) / "eval" / f"seed{seed}"),
-                       mlflow_uri=args.mlflow_uri, experiment="panoptes-eval", variant=label),
+                       height=args.size, task_overrides=task_overrides, out_dir=str(Path(args.out) / "eval" / f"seed{seed}"),
+                       mlflow_uri=args.mlflow_uri, experiment="panoptes-eval", variant=label,
+                       tags={} if seed is None else {"panoptes.train_seed": str(seed)}),
         )  # fmt: skip
         print(f"  {label:<16} seed {seed}  {scenario:<16} score {r['score_mean']:.3f}")
 

@@ -19,6 +19,10 @@ import time
 from pathlib import Path
 
 EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cpu.yaml"
+# Executed-target noise while collecting (sim/collect.py, DART). The sweep-easy expert still scores 0.96
+# on 6 seeds at 0.04 rad (1.00 at 0.03, 0.81 at 0.05): a policy's errors of a few hundredths of a radian
+# at joints 0 and 2 lift the flat body, and demonstrations without such states never show the way back.
+DEMO_ACTION_NOISE = 0.04
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -28,6 +32,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=2, help="rollouts per scenario and row")
     p.add_argument("--size", type=int, default=96, help="render side in pixels")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE, metavar="RAD",
+                   help="DART perturbation of the executed targets during collection (0: none)")  # fmt: skip
     p.add_argument("--experiment", default=str(EXPERIMENT))
     p.add_argument("--data", default="data/demo-sweep")
     p.add_argument("--out", default="outputs/demo")
@@ -59,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     if have < args.episodes:
         summary = collect(
             CollectConfig(task=args.task, episodes=args.episodes - have, out=args.data, seed=have,
-                          width=args.size, height=args.size, workers=args.workers)
+                          width=args.size, height=args.size, workers=args.workers, action_noise=args.action_noise)
         )  # fmt: skip
         if summary.interrupted:
             print("interrupted during collection; the completed episodes are kept", file=sys.stderr)

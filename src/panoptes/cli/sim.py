@@ -22,6 +22,8 @@ def register(subparsers) -> None:
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="task option, e.g. n_blocks=8")
     c.add_argument("--min-score", type=float, default=None, help="discard expert episodes scoring below this")
     c.add_argument("--workers", type=int, default=1, help="processes simulating episodes (one per core)")
+    c.add_argument("--action-noise", type=float, default=0.0, metavar="RAD",
+                   help="perturb the executed targets (DART); the recorded action stays the expert's")  # fmt: skip
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_collect)
 
@@ -64,7 +66,7 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(
         task=args.task, episodes=args.episodes, out=args.out, seed=args.seed, width=args.size, height=args.size,
         task_overrides=parse_sets(args.set), min_score=args.min_score, progress=not args.no_progress,
-        workers=args.workers,
+        workers=args.workers, action_noise=args.action_noise,
     )  # fmt: skip
     s = collect(cfg)
     what = "interrupted: kept" if s.interrupted else "wrote"

@@ -14,7 +14,8 @@ class EvalRun:
     scenario: str
     variant: str
     score: float  # the run's mean episode score (the paper's metric)
-    seed: str
+    seed: str  # the evaluation seed
+    train_seed: str | None = None  # tag panoptes.train_seed (ablation runs): which training run was evaluated
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,7 +37,8 @@ def read_runs(uri: str, experiment: str) -> list[EvalRun]:
     page = None
     while True:
         batch = client.search_runs(
-            [exp.experiment_id], filter_string="tags.`panoptes.kind` = 'eval'", max_results=1000, page_token=page
+            [exp.experiment_id], filter_string="tags.`panoptes.kind` = 'eval'", max_results=1000, page_token=page,
+            order_by=["attributes.start_time DESC"],
         )
         for r in batch:
             if "score_mean" not in r.data.metrics:
@@ -50,6 +52,7 @@ def read_runs(uri: str, experiment: str) -> list[EvalRun]:
                     variant=t.get("variant", "?"),
                     score=float(r.data.metrics["score_mean"]),
                     seed=r.data.params.get("seed", "?"),
+                    train_seed=t.get("panoptes.train_seed"),
                 )  # fmt: skip
             )
         page = batch.token
@@ -59,8 +62,16 @@ def read_runs(uri: str, experiment: str) -> list[EvalRun]:
 
 
 def table(runs: list[EvalRun]) -> dict[tuple[str, str, str], Cell]:
-    """(task, variant, scenario) -> mean and spread of the run scores (over seeds)."""
+    """(task, variant, scenario) -> mean and spread of the run scores (over seeds). Runs come newest
+    first (MLflow's order); an ablation rerun of the same training seed replaces the older evaluation
+    instead of counting twice. Runs without a training seed (reference rows, ``panoptes sim eval``) pool."""
     groups: dict[tuple[str, str, str], list[float]] = {}
+    seen: set[tuple[str, str, str, str]] = set()
     for r in runs:
+        if r.train_seed is not None:
+            key = (r.task, r.variant, r.scenario, r.train_seed)
+            if key in seen:
+                continue
+            seen.add(key)
         groups.setdefault((r.task, r.variant, r.scenario), []).append(r.score)
     return {k: Cell(mean=float(np.mean(v)), std=float(np.std(v)), n=len(v)) for k, v in groups.items()}

@@ -4,6 +4,12 @@ Control at 30 Hz, observations at 10 Hz, as on the robot: every third control ti
 with every camera any observation variant needs (the 21 body cameras and the top-down camera), the
 follower's joints and the expert's target (the "leader" action). Each episode is committed whole;
 Ctrl-C discards only the episode in progress.
+
+``action_noise`` (DART, Laskey et al. 2017): the *executed* target is the expert's plus a slowly varying
+perturbation (an Ornstein-Uhlenbeck process per joint, std ``action_noise`` rad, correlation time
+``noise_tau_s``), while the *recorded* action stays the expert's own target. The demonstrations then
+visit states a little off the expert's path and say how to get back, which is what a policy needs
+once its own small errors move the robot there.
 """
 
 from __future__ import annotations
@@ -33,8 +39,12 @@ class CollectConfig:
     min_score: float | None = None  # discard expert episodes that score below this
     progress: bool = True
     workers: int = 1  # processes simulating episodes; the main process writes them in seed order
+    action_noise: float = 0.0  # rad: std of the perturbation of the executed target (DART); 0: none
+    noise_tau_s: float = 0.4  # correlation time of that perturbation
 
     def __post_init__(self) -> None:
+        if self.action_noise < 0 or self.noise_tau_s <= 0:
+            raise ValueError(f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
@@ -55,10 +65,31 @@ class CollectSummary:
         return 60.0 * (self.committed + self.discarded) / self.seconds if self.seconds else 0.0
 
 
-def run_expert_episode(env: SimRobot, seed: int, record=None, episode_id: str = "") -> tuple[float, int]:
+class ActionNoise:
+    """An Ornstein-Uhlenbeck perturbation per joint, sampled once per control tick."""
+
+    def __init__(self, n: int, std: float, tau_s: float, dt: float, rng: np.random.Generator) -> None:
+        self.std, self.rng = float(std), rng
+        self.decay = float(np.exp(-dt / tau_s))
+        self.value = rng.normal(0.0, self.std, n) if self.std > 0 else np.zeros(n)
+
+    def step(self) -> np.ndarray:
+        if self.std > 0:
+            kick = self.rng.normal(0.0, self.std * np.sqrt(1.0 - self.decay**2), self.value.shape)
+            self.value = self.decay * self.value + kick
+        return self.value
+
+
+def run_expert_episode(
+    env: SimRobot, seed: int, record=None, episode_id: str = "", action_noise: float = 0.0, noise_tau_s: float = 0.4
+) -> tuple[float, int]:
     """One expert episode from ``seed``; with ``record`` (callable taking a StepRecord) every
-    observation step is recorded. Returns (score, number of recorded steps)."""
+    observation step is recorded. With ``action_noise`` the executed target is perturbed (DART) and
+    the recorded action is still the expert's. Returns (score, number of recorded steps)."""
     env.reset(seed)
+    limits = env.robot.joint_limits
+    noise = ActionNoise(env.robot.n_joints, action_noise, noise_tau_s, 1.0 / env.config.control_hz,
+                        np.random.default_rng([seed, 104729]))  # fmt: skip
     task = env.task
     expert = task.make_expert(np.random.default_rng(seed + 7919))
     expert.reset(env.model, env.data, env.read_joints().position)
@@ -76,11 +107,12 @@ def run_expert_episode(env: SimRobot, seed: int, record=None, episode_id: str = 
                     timestamp=state.timestamp,
                     frames=tuple(env.latest_frames()),
                     joints=state.position,
-                    action=np.clip(target, env.robot.joint_limits[:, 0], env.robot.joint_limits[:, 1]),
+                    action=np.clip(target, limits[:, 0], limits[:, 1]),
                 )
             )
             index += 1
-        env.command_joints(target)
+        executed = target + noise.step()
+        env.command_joints(np.clip(executed, limits[:, 0], limits[:, 1]))
         env.step_control()
         if expert.done:
             break
@@ -118,7 +150,8 @@ def collect(cfg: CollectConfig) -> CollectSummary:
             recorder = writer.episode()
             try:
                 if pool is None:
-                    score, steps = run_expert_episode(env, seed, recorder.add, recorder.episode_id)
+                    score, steps = run_expert_episode(env, seed, recorder.add, recorder.episode_id,
+                                                      cfg.action_noise, cfg.noise_tau_s)  # fmt: skip
                 else:
                     got_seed, score, records = next(results)
                     assert got_seed == seed, (got_seed, seed)
@@ -134,7 +167,8 @@ def collect(cfg: CollectConfig) -> CollectSummary:
                 summary.discarded += 1
             else:
                 recorder.commit(info={"seed": seed, "task": cfg.task, "expert_score": score,
-                                      "task_overrides": dict(cfg.task_overrides), "render": [cfg.width, cfg.height]})  # fmt: skip
+                                      "task_overrides": dict(cfg.task_overrides), "render": [cfg.width, cfg.height],
+                                      "action_noise": cfg.action_noise, "noise_tau_s": cfg.noise_tau_s})  # fmt: skip
                 summary.committed += 1
                 summary.steps += steps
             if bar is not None:
@@ -156,6 +190,7 @@ def collect(cfg: CollectConfig) -> CollectSummary:
 # ---- parallel collection: episodes simulated in worker processes, written here by the one writer ----
 
 _WORKER_ENV: SimRobot | None = None
+_WORKER_NOISE: tuple[float, float] = (0.0, 0.4)
 
 
 def _worker_results(cfg: CollectConfig):
@@ -173,13 +208,14 @@ def _worker_init(cfg: CollectConfig) -> None:
     from panoptes.sim.tasks import get_task
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    global _WORKER_ENV
+    global _WORKER_ENV, _WORKER_NOISE
+    _WORKER_NOISE = (cfg.action_noise, cfg.noise_tau_s)
     _WORKER_ENV = SimRobot(get_task(cfg.task, **cfg.task_overrides), SimConfig(width=cfg.width, height=cfg.height))
 
 
 def _worker_episode(seed: int) -> tuple[int, float, list[StepRecord]]:
     records: list[StepRecord] = []
-    score, _ = run_expert_episode(_WORKER_ENV, seed, records.append, "pending")
+    score, _ = run_expert_episode(_WORKER_ENV, seed, records.append, "pending", *_WORKER_NOISE)
     return seed, score, records
 
 

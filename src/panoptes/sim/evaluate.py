@@ -51,6 +51,7 @@ class EvalConfig:
     asynchronous: bool = False
     max_frame_age_s: float = 1.0
     blink_mode: str | None = None  # default: the checkpoint's; "mask" for reference rows
+    tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags, e.g. the training seed
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -80,7 +81,7 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
     loaded = load_policy(spec)
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
     # The deployment path (bf16 where the CPU has AMX, cached cross-attention K/V, rolling feature cache).
-    # The cache only saves encoding when consecutive calls share a step; with T_a=8 they rarely do.
+    # The runner prefetches the older step of each chunk's window, so a chunk call encodes one step.
     return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink
 
 
@@ -162,7 +163,8 @@ def _policy_episode(env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: st
         stats={"chunks": stats.chunks, "ticks": stats.ticks, "skipped_actions": stats.skipped_actions,
                "velocity_limited": stats.velocity_limited, "dropped": frames.stats.dropped,
                "delayed": frames.stats.delayed, "camera_steps": frames.stats.steps,
-               "mean_inference_s": float(np.mean(stats.inference_s)) if stats.inference_s else 0.0},
+               "mean_inference_s": float(np.mean(stats.inference_s)) if stats.inference_s else 0.0,
+               "prefetches": stats.prefetches},
     )  # fmt: skip
 
 
@@ -228,7 +230,7 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
     name = f"eval/{result['task']}/{result['scenario']}/{result['variant']}"
     with mlflow.start_run(run_name=name) as run:
         mlflow.set_tags({"panoptes.kind": "eval", "task": result["task"], "scenario": result["scenario"],
-                         "variant": result["variant"]})  # fmt: skip
+                         "variant": result["variant"], **result["config"].get("tags", {})})  # fmt: skip
         cfg = result["config"]
         mlflow.log_params({"policy": result["policy"], "episodes": cfg["episodes"], "seed": cfg["seed"],
                            "blink_mode": result["blink_mode"], "render": f"{cfg['width']}x{cfg['height']}"})  # fmt: skip
