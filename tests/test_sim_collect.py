@@ -85,7 +85,7 @@ def test_interrupt_keeps_completed_episodes(tmp_path, monkeypatch):
     real = collect_mod.run_expert_episode
     calls = []
 
-    def pressed_ctrl_c_in_the_second_episode(env, seed, record=None, episode_id=""):
+    def pressed_ctrl_c_in_the_second_episode(env, seed, record=None, episode_id="", *noise):
         calls.append(seed)
         if len(calls) == 2:
             record_steps = []
@@ -96,8 +96,8 @@ def test_interrupt_keeps_completed_episodes(tmp_path, monkeypatch):
                 if len(record_steps) == 3:
                     raise KeyboardInterrupt
 
-            return real(env, seed, record_then_interrupt, episode_id)
-        return real(env, seed, record, episode_id)
+            return real(env, seed, record_then_interrupt, episode_id, *noise)
+        return real(env, seed, record, episode_id, *noise)
 
     monkeypatch.setattr(collect_mod, "run_expert_episode", pressed_ctrl_c_in_the_second_episode)
     cfg = CollectConfig(
