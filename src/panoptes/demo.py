@@ -61,7 +61,17 @@ def main(argv: list[str] | None = None) -> int:
     timings: dict[str, float] = {}
 
     t = stage(f"1/3 collect {args.episodes} expert demonstrations ({args.task}, {args.size}x{args.size})")
-    have = read_manifest(args.data)["n_episodes"] if (Path(args.data) / "manifest.json").exists() else 0
+    have = 0
+    if (Path(args.data) / "manifest.json").exists():
+        manifest = read_manifest(args.data)
+        have = manifest["n_episodes"]
+        wanted = {"task": args.task, "action_noise": args.action_noise, "render": [args.size, args.size]}
+        for e in manifest["episodes"]:
+            got = {k: e.get("info", {}).get(k, 0.0 if k == "action_noise" else None) for k in wanted}
+            if got != wanted:
+                print(f"{args.data} holds episodes collected with {got}, this demo collects {wanted}: delete the "
+                      "folder or pass --data to another one", file=sys.stderr)  # fmt: skip
+                return 2
     if have < args.episodes:
         summary = collect(
             CollectConfig(task=args.task, episodes=args.episodes - have, out=args.data, seed=have,
