@@ -26,7 +26,8 @@ def markdown(runs: list[EvalRun]) -> str:
     for task in sorted({r.task for r in runs}):
         variants = _order([r.variant for r in runs if r.task == task], REFERENCE_FIRST, REFERENCE_LAST)
         scenarios = _order([r.scenario for r in runs if r.task == task], known=SCENARIO_ORDER)
-        lines += [f"### {task}", "", "Score (the paper's metric, %): mean ± spread over evaluation seeds (runs).", ""]
+        lines += [f"### {task}", "", "Score (the paper's metric, %): mean ± standard deviation over runs (n): one evaluation run per "
+                  "training seed; the reference rows pool their runs.", ""]
         lines.append("| variant | " + " | ".join(scenarios) + " |")
         lines.append("|---|" + "---|" * len(scenarios))
         for v in variants:
