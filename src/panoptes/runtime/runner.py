@@ -207,10 +207,16 @@ class ChunkRunner:
             ends = chunk.start + self.T_a * dt_a
         if chunk is None:
             return self._infer_now()
-        lead = (np.mean(self.stats.inference_s[-5:]) if self.stats.inference_s else 0.1) + dt_a
-        if t >= ends - lead and self._pending is None and (self._worker is None or not self._worker.is_alive()):
+        if t >= ends - self._lead(dt_a) and self._pending is None and not self._busy():
             self._request(self.assembler.history[-1].time, self.assembler.observation())
         return chunk
+
+    def _lead(self, dt_a: float) -> float:
+        """How long before a chunk ends the next one is asked for (asynchronous): recent inference + one step."""
+        return (np.mean(self.stats.inference_s[-5:]) if self.stats.inference_s else 0.1) + dt_a
+
+    def _busy(self) -> bool:
+        return self._worker is not None and self._worker.is_alive()
 
     def _maybe_prefetch(self, chunk: _Chunk, t: float, dt_a: float) -> None:
         """Encode this observation step ahead if the next chunk will use it but is not asked for yet."""
@@ -220,14 +226,13 @@ class ChunkRunner:
             return
         due = chunk.start + self.T_a * dt_a  # when the next chunk is asked for (synchronous)
         if self.config.asynchronous:
-            lead = (np.mean(self.stats.inference_s[-5:]) if self.stats.inference_s else 0.1) + dt_a
-            due -= lead
+            due -= self._lead(dt_a)
         if not (due - (T_o - 1) * dt_a - 1e-9 <= t < due - 1e-9) or due >= self._end - 1e-9:
             return
         newest = {k: v[:, -1:] for k, v in self.assembler.observation().items()}  # (1, 1, ...): this step only
         if not self.config.asynchronous:
             self._run_prefetch(prefetch, newest)
-        elif self._pending is None and (self._worker is None or not self._worker.is_alive()):
+        elif self._pending is None and not self._busy():
             self._worker = threading.Thread(
                 target=self._prefetch_worker, args=(prefetch, newest), name="panoptes-prefetch", daemon=True
             )
