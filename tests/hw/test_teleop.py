@@ -140,9 +140,12 @@ def test_teleop_records_an_episode_the_training_pipeline_reads(robot, sysfs, tmp
     joints = np.concatenate([c.joints for c in chunks])
     action = np.concatenate([c.action for c in chunks])
     stamps = np.concatenate([c.timestamp for c in chunks])
-    # 10 Hz: the typical interval is 0.1 s; on a loaded 2-core machine a single tick may run late.
+    # 10 Hz on absolute deadlines: the typical interval is 0.1 s; on a loaded 2-core machine a single
+    # tick may run late and the next one catches up (measured: 0.153 s then 0.038 s), so check that
+    # every step stays near its slot on the 10 Hz grid rather than bounding single intervals.
     assert np.median(np.diff(stamps)) == pytest.approx(0.1, abs=0.01)
-    assert np.diff(stamps).min() > 0.05 and np.diff(stamps).max() < 0.25
+    slots = stamps[0] + 0.1 * np.arange(len(stamps))
+    assert np.abs(stamps - slots).max() < 0.08
     assert np.abs(action).max() > 0.1  # the leader moved ...
     assert np.abs(joints - action).max() < 0.25  # ... and the follower tracked it
     assert all(c.camera_valid.all() for c in chunks)
