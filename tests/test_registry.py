@@ -36,6 +36,6 @@ def test_builtin_module_failure_is_not_hidden():
 
 def test_catalogue_has_every_family():
     regs = catalogue.registries()
-    assert set(regs) >= {"robots", "encoders", "pose_encodings", "observations", "noise_schedulers", "tasks"}
+    assert set(regs) >= {"robots", "encoders", "pose_encodings", "observations", "noise_schedulers", "tasks", "experts"}
     assert "robopanoptes" in regs["robots"].names()
     assert set(regs["observations"].names()) >= {"whole-body", "head", "neck", "top-down"}

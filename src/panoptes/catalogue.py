@@ -21,7 +21,11 @@ pose_encodings = Registry("pose_encodings", "pose encoding", builtins=("panoptes
 observations = Registry("observations", "observation variant", builtins=("panoptes.observations",))
 noise_schedulers = Registry("noise_schedulers", "noise scheduler", builtins=("panoptes.policy.schedulers",))
 tasks = Registry("tasks", "task", builtins=("panoptes.sim.tasks",))
+# Scripted demonstrators, keyed by a task's ``name`` (the task class's: variants such as sweep-easy share
+# the sweep expert). Each entry is ``(task, rng) -> ScriptedExpert``. Experts import tasks, never the
+# reverse, so a plugin task brings its own expert through the entry-point group ``panoptes.experts``.
+experts = Registry("experts", "expert", builtins=("panoptes.sim.experts",))
 
 
 def registries() -> dict[str, Registry]:
-    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks)}
+    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks, experts)}

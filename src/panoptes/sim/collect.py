@@ -24,6 +24,7 @@ import numpy as np
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.sim.env import SimConfig, SimRobot
+from panoptes.sim.experts import make_expert
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -44,7 +45,9 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         if self.action_noise < 0 or self.noise_tau_s <= 0:
-            raise ValueError(f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}")
+            raise ValueError(
+                f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}"
+            )
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
@@ -91,7 +94,7 @@ def run_expert_episode(
     noise = ActionNoise(env.robot.n_joints, action_noise, noise_tau_s, 1.0 / env.config.control_hz,
                         np.random.default_rng([seed, 104729]))  # fmt: skip
     task = env.task
-    expert = task.make_expert(np.random.default_rng(seed + 7919))
+    expert = make_expert(task, np.random.default_rng(seed + 7919))
     expert.reset(env.model, env.data, env.read_joints().position)
     per_obs = round(env.config.control_hz / env.config.obs_hz)
     n_ticks = int(round(task.episode_seconds * env.config.control_hz))

@@ -91,10 +91,6 @@ class SimTask(ABC):
     def score(self, model, data) -> TaskScore:
         """The paper's metric on the current state."""
 
-    @abstractmethod
-    def make_expert(self, rng: np.random.Generator):
-        """A scripted expert for this task (see ``panoptes.sim.experts``)."""
-
 
 @dataclass(frozen=True, kw_only=True)
 class TaskEntry:

@@ -148,8 +148,3 @@ class StowTask(SimTask):
         closed = self.drawer_opening(data) < CLOSED_TOLERANCE
         ok = bool(inside.all() and closed)
         return TaskScore(score=float(ok), success=ok, info={"inside": int(inside.sum()), "closed": bool(closed)})
-
-    def make_expert(self, rng: np.random.Generator):
-        from panoptes.sim.experts.stow import StowExpert
-
-        return StowExpert(self, rng)

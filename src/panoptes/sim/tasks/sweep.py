@@ -142,11 +142,6 @@ class SweepTask(SimTask):
             info={"in_zone": int(inside.sum()), "n_objects": len(inside)},
         )
 
-    def make_expert(self, rng: np.random.Generator):
-        from panoptes.sim.experts.sweep import SweepExpert
-
-        return SweepExpert(self, rng)
-
 
 # ---- geometry helpers --------------------------------------------------------------------------------
 

@@ -126,8 +126,3 @@ class UnboxTask(SimTask):
     def score(self, model, data) -> TaskScore:
         off = self.lid_off(data)
         return TaskScore(score=float(off), success=off, info={})
-
-    def make_expert(self, rng: np.random.Generator):
-        from panoptes.sim.experts.unbox import UnboxExpert
-
-        return UnboxExpert(self, rng)
