@@ -14,8 +14,9 @@ import torch
 from panoptes.config import ExperimentConfig
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot.description import RobotDescription
+from panoptes.training.checkpoint import CHECKPOINT_KEY, finish_checkpoint, restore_frozen_encoder
 
-CHECKPOINT_KEY = "panoptes"
+__all__ = ["CHECKPOINT_KEY", "PolicySystem"]
 
 
 class PolicySystem(pl.LightningModule):
@@ -64,18 +65,8 @@ class PolicySystem(pl.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint[CHECKPOINT_KEY] = checkpoint_metadata(self.cfg, self.robot, self.policy, self.stats)
+        # Runs after the callbacks' hooks (the EMA's swaps its average into state_dict first).
+        finish_checkpoint(checkpoint, self.cfg, self.robot, self.policy, self.stats)
 
-
-def checkpoint_metadata(cfg: ExperimentConfig, robot: RobotDescription, policy: WholeBodyPolicy, stats) -> dict:
-    """Everything needed to rebuild the policy and refuse a mismatched robot; plain types only, so the
-    checkpoint loads with ``torch.load(weights_only=True)``."""
-    return {
-        "format": 1,
-        "config": cfg.to_dict(),
-        "robot": robot.name,
-        "description_id": robot.description_id,
-        "cameras": list(policy.camera_names),
-        "n_joints": robot.n_joints,
-        "stats": stats,
-    }
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        restore_frozen_encoder(checkpoint, self.policy)  # resuming: the frozen encoder is not in the file
