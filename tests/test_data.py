@@ -30,7 +30,7 @@ from panoptes.data.reader import (
     validate_dataset,
 )
 from panoptes.data.schema import StepRecord
-from panoptes.data.statistics import compute_statistics
+from panoptes.data.statistics import NormalizerStats, compute_statistics
 from panoptes.data.synthetic import gradient_images, write_synthetic_dataset
 from panoptes.data.windows import ImageWindows, WindowLoader, WindowSpec, batches_per_rank, plan_slot
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
@@ -312,14 +312,27 @@ def test_statistics_train_split_min_max_and_fk_pose(dataset, robot):
     manifest = read_manifest(dataset)
     train = [e for e in manifest["episodes"] if e["split"] == "train"]
     assert len(train) == 3
-    assert np.allclose(stats["joints"]["min"], np.min([e["joints_min"] for e in train], 0))
-    assert np.allclose(stats["action"]["max"], np.max([e["action_max"] for e in train], 0))
+    assert np.allclose(stats.joints.min, np.min([e["joints_min"] for e in train], 0))
+    assert np.allclose(stats.action.max, np.max([e["action_max"] for e in train], 0))
     q = np.concatenate([np.asarray(json.loads((dataset / f"{e['id']}.json").read_text())["joints"]) for e in train])
     poses = CameraKinematics(robot, cams)(torch.from_numpy(q)).reshape(-1, 9).numpy()
-    assert np.allclose(stats["pose"]["min"], poses.min(0)) and np.allclose(stats["pose"]["max"], poses.max(0))
-    assert len(stats["pose"]["min"]) == 9 and len(stats["joints"]["min"]) == robot.n_joints
+    assert np.allclose(stats.pose.min, poses.min(0)) and np.allclose(stats.pose.max, poses.max(0))
+    assert len(stats.pose.min) == 9 and len(stats.joints.min) == robot.n_joints
     static = compute_statistics(dataset, robot, ["head_front", "top_down"])  # a static camera is included
-    assert static["pose"]["max"][2] == pytest.approx(1.10)  # the top-down camera's height
+    assert static.pose.max[2] == pytest.approx(1.10)  # the top-down camera's height
+    plain = stats.to_dict()  # what checkpoints store: plain lists, the layout older files have
+    assert plain["pose"]["min"] == list(stats.pose.min) and NormalizerStats.from_dict(plain) == stats
+    assert NormalizerStats.coerce(plain) == stats and NormalizerStats.coerce(stats) is stats
+
+
+def test_normaliser_statistics_refuse_a_bad_layout():
+    good = {"joints": {"min": [0.0], "max": [1.0]}, "action": {"min": [0.0], "max": [1.0]}}
+    with pytest.raises(ValueError, match=r"need exactly \['joints', 'action', 'pose'\].*got \['action', 'joints'\]"):
+        NormalizerStats.from_dict(good)
+    with pytest.raises(ValueError, match=r"min <= max, got min=\[2.0\] max=\[1.0\]"):
+        NormalizerStats.from_dict(good | {"pose": {"min": [2.0], "max": [1.0]}})
+    with pytest.raises(ValueError, match="stats\\['pose'\\] must be a mapping with exactly 'min' and 'max'"):
+        NormalizerStats.from_dict(good | {"pose": {"lo": [0.0]}})
 
 
 # ---- feature cache -----------------------------------------------------------------------------------

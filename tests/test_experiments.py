@@ -90,3 +90,28 @@ def test_bad_values_are_explained(tmp_path):
         load_experiment(bad)
     with pytest.raises(ValueError, match="key.sub=value"):
         load_experiment(EXPERIMENTS / "base.yaml", ["nonsense"])
+
+
+def test_fixed_choices_are_str_enums_checked_when_the_config_is_read():
+    from enum import StrEnum
+
+    from panoptes.config import DiffusionConfig, FeaturePrecision, LRSchedule, PredictionType
+
+    cfg = load_experiment(EXPERIMENTS / "base.yaml", ["diffusion.prediction_type=sample", "optim.schedule=constant"])
+    assert cfg.diffusion.prediction_type is PredictionType.SAMPLE and cfg.optim.schedule is LRSchedule.CONSTANT
+    assert cfg.data.feature_precision is FeaturePrecision.FP32 and isinstance(cfg.diffusion.beta_schedule, StrEnum)
+    assert cfg.to_dict()["diffusion"]["prediction_type"] == "sample"  # plain values in saved configs
+    with pytest.raises(ValueError, match=r"diffusion.prediction_type must be one of \['epsilon', 'sample', 'v_pr"):
+        load_experiment(EXPERIMENTS / "base.yaml", ["diffusion.prediction_type=eps"])
+    with pytest.raises(ValueError, match=r"data.feature_precision must be one of \['fp32', 'bf16'\], got 'fp16'"):
+        load_experiment(EXPERIMENTS / "base.yaml", ["data.feature_precision=fp16"])
+    with pytest.raises(ValueError, match="diffusion.beta_schedule must be one of"):  # built directly, too
+        DiffusionConfig(beta_schedule="cosine")
+
+
+def test_a_value_that_fits_no_alternative_says_why_for_each():
+    with pytest.raises(ValueError) as e:
+        load_experiment(EXPERIMENTS / "base.yaml", ["train.devices=[1, 2]"])
+    message = str(e.value)
+    assert "train.devices: [1, 2] fits none of" in message
+    assert "train.devices must be an integer, got [1, 2]" in message and "must be a string" in message

@@ -339,3 +339,18 @@ def test_paper_configuration_parameter_count():
     assert trainable == tokens + step + transformer
     assert frozen == sum(p.numel() for p in policy.encoder.parameters()) > 85_000_000
     assert policy.n_cond_tokens == 45
+
+
+def test_predict_action_runs_in_eval_mode_and_restores_each_modules_mode():
+    policy = make_policy(policy={"dropout": 0.5})
+    obs = make_obs(policy)
+    reference = policy.eval().predict_action(obs, generator=torch.Generator().manual_seed(0))
+    policy.train()
+    policy.tokens.eval()  # a mixed state must come back as it was
+    modes = {name: m.training for name, m in policy.named_modules()}
+    action = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(action, reference)  # with dropout active the actions move (by ~0.8 rad)
+    memory, mask = policy.observation_memory(obs)
+    sampled = policy.sample_actions(memory, mask, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(sampled, reference)
+    assert {name: m.training for name, m in policy.named_modules()} == modes

@@ -31,9 +31,37 @@ class SchedulerKind(StrEnum):
     DDPM = "ddpm"
 
 
-def _choice(value: Any, allowed: list[str], what: str) -> None:
-    if value not in allowed:
-        raise ValueError(f"{what} must be one of {allowed}, got {value!r}")
+class BetaSchedule(StrEnum):  # diffusers' names
+    LINEAR = "linear"
+    SCALED_LINEAR = "scaled_linear"
+    SQUAREDCOS_CAP_V2 = "squaredcos_cap_v2"
+
+
+class PredictionType(StrEnum):  # what the denoiser regresses (diffusers' names)
+    EPSILON = "epsilon"
+    SAMPLE = "sample"
+    V_PREDICTION = "v_prediction"
+
+
+class LRSchedule(StrEnum):
+    COSINE = "cosine"
+    CONSTANT = "constant"  # after the warm-up
+
+
+class FeaturePrecision(StrEnum):  # encoder precision while building the feature cache
+    FP32 = "fp32"
+    BF16 = "bf16"  # autocast
+
+
+E = typing.TypeVar("E", bound=Enum)
+
+
+def _enum(cls: type[E], value: Any, what: str) -> E:
+    """``value`` as a member of the closed set ``cls``; anything else raises with the good values listed."""
+    try:
+        return cls(value)
+    except ValueError:
+        raise ValueError(f"{what} must be one of {[m.value for m in cls]}, got {value!r}") from None
 
 
 @dataclass(kw_only=True)
@@ -103,15 +131,15 @@ class DiffusionConfig:
     scheduler: SchedulerKind = SchedulerKind.DDIM
     train_steps: int = 50
     inference_steps: int = 16
-    beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
+    beta_schedule: BetaSchedule = BetaSchedule.SQUAREDCOS_CAP_V2
+    prediction_type: PredictionType = PredictionType.EPSILON
     clip_sample: bool = True
     input_perturbation: float = 0.1
 
     def __post_init__(self) -> None:
-        self.scheduler = SchedulerKind(self.scheduler)
-        _choice(self.beta_schedule, ["linear", "scaled_linear", "squaredcos_cap_v2"], "diffusion.beta_schedule")
-        _choice(self.prediction_type, ["epsilon", "sample", "v_prediction"], "diffusion.prediction_type")
+        self.scheduler = _enum(SchedulerKind, self.scheduler, "diffusion.scheduler")
+        self.beta_schedule = _enum(BetaSchedule, self.beta_schedule, "diffusion.beta_schedule")
+        self.prediction_type = _enum(PredictionType, self.prediction_type, "diffusion.prediction_type")
         if not 1 <= self.inference_steps <= self.train_steps:
             raise ValueError(
                 f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
@@ -124,7 +152,7 @@ class BlinkConfig:
     mode: BlinkMode = BlinkMode.MASK
 
     def __post_init__(self) -> None:
-        self.mode = BlinkMode(self.mode)
+        self.mode = _enum(BlinkMode, self.mode, "blink.mode")
         if not 0 <= self.p < 1:
             raise ValueError(f"blink.p must be in [0, 1), got {self.p}")
 
@@ -135,11 +163,11 @@ class OptimConfig:
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     warmup_steps: int = 2000
-    schedule: str = "cosine"
+    schedule: LRSchedule = LRSchedule.COSINE
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)
-        _choice(self.schedule, ["cosine", "constant"], "optim.schedule")
+        self.schedule = _enum(LRSchedule, self.schedule, "optim.schedule")
 
 
 @dataclass(kw_only=True)
@@ -160,7 +188,7 @@ class DataConfig:
     cache_dir: str | None = None  # default: <data.path>/features
     skip_corrupt: bool = False  # skip and count corrupt samples instead of raising
     pad_after: int | None = None  # most actions padded at an episode's end; None: policy.T_a - 1 (Diffusion Policy)
-    feature_precision: str = "fp32"  # encoder precision when building the cache: "fp32" or "bf16" (autocast)
+    feature_precision: FeaturePrecision = FeaturePrecision.FP32  # encoder precision when building the cache
     feature_jitter_variants: int = 0  # colour-jittered copies per frame in the cache (train episodes); 0: clean only
 
     def __post_init__(self) -> None:
@@ -173,7 +201,7 @@ class DataConfig:
             raise ValueError(f"data.decode_batch must be >= 1, got {self.decode_batch}")
         if self.pad_after is not None and self.pad_after < 0:
             raise ValueError(f"data.pad_after must be >= 0 or null, got {self.pad_after}")
-        _choice(self.feature_precision, ["fp32", "bf16"], "data.feature_precision")
+        self.feature_precision = _enum(FeaturePrecision, self.feature_precision, "data.feature_precision")
 
 
 @dataclass(kw_only=True)
@@ -279,12 +307,9 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
                 return _coerce(a, value, where)
             except ValueError as e:
                 errors.append(str(e))
-        raise ValueError(f"{where}: {value!r} fits none of {hint}")
+        raise ValueError(f"{where}: {value!r} fits none of {hint}: " + "; ".join(errors))
     if isinstance(hint, type) and issubclass(hint, Enum):
-        try:
-            return hint(value)
-        except ValueError:
-            raise ValueError(f"{where} must be one of {[m.value for m in hint]}, got {value!r}") from None
+        return _enum(hint, value, where)
     if origin is tuple:
         return tuple(value)
     if hint is bool:

@@ -32,7 +32,7 @@ from panoptes.data.features import (
     policy_jitter,
 )
 from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
-from panoptes.data.statistics import check_robot, compute_statistics
+from panoptes.data.statistics import NormalizerStats, check_robot, compute_statistics
 from panoptes.data.windows import ImageWindows, LoaderStats, PlannedWindows, WindowLoader, WindowSpec
 from panoptes.data.writer import read_manifest
 from panoptes.observations import get_variant
@@ -80,7 +80,7 @@ class DemoDataModule(pl.LightningDataModule):
         pad_after = cfg.data.pad_after if cfg.data.pad_after is not None else cfg.policy.T_a - 1
         self.spec = WindowSpec(T_o=cfg.policy.T_o, T_p=cfg.policy.T_p, pad_after=pad_after)
         self.manifest: dict[str, Any] | None = None
-        self.stats: dict[str, dict[str, list[float]]] | None = None
+        self.stats: NormalizerStats | None = None
         self.image_hw: tuple[int, int] | None = None
         self.feature_cache: FeatureCache | None = None
         self._sources: dict[str, list[EpisodeSource]] = {}

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from panoptes.config import FeaturePrecision
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest
@@ -58,7 +59,6 @@ from panoptes.data.writer import atomic_write_text, read_manifest
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
-PRECISIONS = ("fp32", "bf16")
 _FP16_MAX = float(np.finfo(np.float16).max)
 
 JitterFn = Callable[[torch.Tensor, torch.Generator], torch.Tensor]  # (M, 3, S, S) [0, 1] -> same, own draw per image
@@ -98,15 +98,18 @@ def policy_jitter(jitter_cfg: Any) -> tuple[JitterFn, str]:
 class CacheSettings:
     cameras: tuple[str, ...]
     center_crop: bool = True
-    precision: str = "fp32"  # "fp32" or "bf16" (autocast)
+    precision: FeaturePrecision = FeaturePrecision.FP32
     jitter_variants: int = 0  # K jittered copies per frame, train episodes only
     jitter_id: str | None = None  # identity of the jitter function and its settings (part of the key)
     decode_batch: int = 8
     skip_corrupt: bool = False
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"feature precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        if self.precision not in set(FeaturePrecision):
+            raise ValueError(
+                f"feature precision must be one of {[p.value for p in FeaturePrecision]}, got {self.precision!r}"
+            )
+        object.__setattr__(self, "precision", FeaturePrecision(self.precision))
         if self.jitter_variants < 0:
             raise ValueError(f"jitter_variants must be >= 0, got {self.jitter_variants}")
         if self.jitter_variants and not self.jitter_id:
@@ -144,7 +147,7 @@ def cache_key(encoder: Any, settings: CacheSettings, root: Path) -> tuple[str, d
         "input_size": int(encoder.spec.input_size),
         "center_crop": settings.center_crop,
         "cameras": list(settings.cameras),
-        "precision": settings.precision,
+        "precision": settings.precision.value,
         "jitter_variants": settings.jitter_variants,
         "jitter": settings.jitter_id if settings.jitter_variants else None,
         "dataset": str(root.resolve()),
@@ -332,7 +335,7 @@ def _encode(
     jitter: JitterFn | None,
     generator: torch.Generator,
     device: torch.device,
-    precision: str,
+    precision: FeaturePrecision,
 ) -> np.ndarray:
     """(n, N, H, W, 3) uint8 -> (n, N, V, F) float32: the clean frame, then V - 1 jittered copies."""
     n, N = images.shape[:2]
@@ -342,7 +345,9 @@ def _encode(
         pixels = encoder.resize(x)  # (n*N, 3, S, S) in [0, 1]
         for v in range(n_variants):
             p = pixels if v == 0 else jitter(pixels, generator)
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            with torch.autocast(
+                device_type=device.type, dtype=torch.bfloat16, enabled=precision is FeaturePrecision.BF16
+            ):
                 f = encoder(encoder.normalize(p))  # (n*N, F)
             out.append(f.float().reshape(n, N, -1))
     return torch.stack(out, dim=2).cpu().numpy()

@@ -11,8 +11,10 @@ handles them.
 from __future__ import annotations
 
 import json
+import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,62 @@ import torch
 from panoptes.data.writer import read_manifest
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import POSE_DIM, CameraKinematics
+
+
+@dataclass(frozen=True, kw_only=True)
+class Range:
+    """Per-dimension minimum and maximum of one quantity."""
+
+    min: tuple[float, ...]
+    max: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        lo, hi = tuple(float(x) for x in self.min), tuple(float(x) for x in self.max)
+        if len(lo) != len(hi) or not lo:
+            raise ValueError(f"min and max need the same, non-zero number of values, got {len(lo)} and {len(hi)}")
+        if not all(math.isfinite(x) for x in lo + hi) or any(a > b for a, b in zip(lo, hi)):
+            raise ValueError(f"statistics must be finite with min <= max, got min={list(lo)} max={list(hi)}")
+        object.__setattr__(self, "min", lo)
+        object.__setattr__(self, "max", hi)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"min": list(self.min), "max": list(self.max)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "range") -> Range:
+        if not isinstance(data, Mapping) or set(data) != {"min", "max"}:
+            raise ValueError(f"{where} must be a mapping with exactly 'min' and 'max', got {data!r}")
+        return cls(min=tuple(data["min"]), max=tuple(data["max"]))
+
+
+@dataclass(frozen=True, kw_only=True)
+class NormalizerStats:
+    """What the policy's min-max normaliser is fitted with (contracts.md): ``joints`` and ``action`` (J
+    values each), ``pose`` (9, shared across cameras). ``to_dict``/``from_dict`` give the plain layout
+    ``{"joints": {"min": [...], "max": [...]}, ...}`` that checkpoints store (weights-only loading)."""
+
+    joints: Range
+    action: Range
+    pose: Range
+
+    def ranges(self) -> dict[str, Range]:
+        return {"joints": self.joints, "action": self.action, "pose": self.pose}
+
+    def to_dict(self) -> dict[str, dict[str, list[float]]]:
+        return {key: r.to_dict() for key, r in self.ranges().items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> NormalizerStats:
+        keys = ("joints", "action", "pose")
+        if not isinstance(data, Mapping) or set(data) != set(keys):
+            got = sorted(data) if isinstance(data, Mapping) else type(data).__name__
+            raise ValueError(f"normaliser statistics need exactly {list(keys)}, each with 'min' and 'max'; got {got}")
+        return cls(**{k: Range.from_dict(data[k], f"stats[{k!r}]") for k in keys})
+
+    @classmethod
+    def coerce(cls, stats: NormalizerStats | Mapping[str, Any]) -> NormalizerStats:
+        """``stats`` itself, or built from the plain layout (what older code and checkpoints pass)."""
+        return stats if isinstance(stats, cls) else cls.from_dict(stats)
 
 
 def check_robot(manifest: dict[str, Any], robot: RobotDescription, root: str | os.PathLike) -> None:
@@ -34,10 +92,8 @@ def check_robot(manifest: dict[str, Any], robot: RobotDescription, root: str | o
         )
 
 
-def compute_statistics(
-    root: str | os.PathLike, robot: RobotDescription, cameras: Sequence[str]
-) -> dict[str, dict[str, list[float]]]:
-    """``{"joints": {"min": [J], "max": [J]}, "action": {...}, "pose": {"min": [9], "max": [9]}}`` (train split)."""
+def compute_statistics(root: str | os.PathLike, robot: RobotDescription, cameras: Sequence[str]) -> NormalizerStats:
+    """Joint, action (J each) and camera-pose (9) ranges over the train split."""
     root = Path(root)
     manifest = read_manifest(root)
     check_robot(manifest, robot, root)
@@ -47,12 +103,12 @@ def compute_statistics(
             f"{root / 'manifest.json'} has no train episodes (splits: "
             f"{ {k: len(v) for k, v in manifest['splits'].items()} }); record more episodes"
         )
-    stats: dict[str, dict[str, list[float]]] = {}
+    ranges: dict[str, Range] = {}
     for name in ("joints", "action"):
-        stats[name] = {
-            "min": np.min([e[f"{name}_min"] for e in train], axis=0).tolist(),
-            "max": np.max([e[f"{name}_max"] for e in train], axis=0).tolist(),
-        }
+        ranges[name] = Range(
+            min=tuple(np.min([e[f"{name}_min"] for e in train], axis=0).tolist()),
+            max=tuple(np.max([e[f"{name}_max"] for e in train], axis=0).tolist()),
+        )
     kinematics = CameraKinematics(robot, list(cameras))
     lo, hi = np.full(POSE_DIM, np.inf), np.full(POSE_DIM, -np.inf)
     for e in train:
@@ -60,8 +116,7 @@ def compute_statistics(
         with torch.no_grad():
             poses = kinematics(torch.from_numpy(q)).reshape(-1, POSE_DIM).numpy()  # (L * N_cam, 9)
         lo, hi = np.minimum(lo, poses.min(0)), np.maximum(hi, poses.max(0))
-    stats["pose"] = {"min": lo.tolist(), "max": hi.tolist()}
-    return stats
+    return NormalizerStats(**ranges, pose=Range(min=tuple(lo.tolist()), max=tuple(hi.tolist())))
 
 
 def sidecar_joints(root: Path, entry: dict[str, Any], n_joints: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 from dataclasses import asdict, dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,14 @@ from panoptes.catalogue import encoders
 from panoptes.config import EncoderConfig
 
 RANDOM_WEIGHTS = "random"
-COLOUR_ORDERS = ("RGB", "BGR")
+
+
+class ColourOrder(StrEnum):
+    """What the network wants; inputs are always RGB."""
+
+    RGB = "RGB"
+    BGR = "BGR"
+
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -40,14 +48,15 @@ class EncoderSpec:
     input_size: int  # square side the network expects
     mean: tuple[float, float, float]  # in the network's colour order
     std: tuple[float, float, float]
-    colour_order: str  # "RGB" or "BGR": what the network wants; inputs are always RGB
+    colour_order: ColourOrder  # what the network wants ("RGB" or "BGR" accepted); inputs are always RGB
     feature_dim: int
 
     def __post_init__(self) -> None:
         if self.input_size < 1 or self.feature_dim < 1:
             raise ValueError(f"input_size and feature_dim must be positive, got {self.input_size}, {self.feature_dim}")
-        if self.colour_order not in COLOUR_ORDERS:
-            raise ValueError(f"colour_order must be one of {list(COLOUR_ORDERS)}, got {self.colour_order!r}")
+        if self.colour_order not in set(ColourOrder):
+            raise ValueError(f"colour_order must be one of {[c.value for c in ColourOrder]}, got {self.colour_order!r}")
+        object.__setattr__(self, "colour_order", ColourOrder(self.colour_order))
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
             raise ValueError(f"mean and std need 3 values each (std > 0), got {self.mean}, {self.std}")
 
@@ -106,7 +115,7 @@ class VisionEncoder(nn.Module):
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """float [0, 1] RGB (N, 3, S, S) -> network input (colour order, mean/std)."""
-        if self.spec.colour_order == "BGR":
+        if self.spec.colour_order is ColourOrder.BGR:
             x = x.flip(1)
         return (x - self._mean.to(x.dtype)) / self._std.to(x.dtype)
 
@@ -153,7 +162,7 @@ class VisionEncoder(nn.Module):
         return {
             "name": self.name,
             "weights": weights,
-            "spec": asdict(self.spec),
+            "spec": asdict(self.spec) | {"colour_order": self.spec.colour_order.value},
             "input_size": self.spec.input_size,
             "center_crop": self.center_crop,
             "frozen": self.frozen,

@@ -13,14 +13,16 @@ when ``.training``); ``predict_action`` samples with the configured diffusers sc
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from panoptes.config import BlinkMode, ExperimentConfig
+from panoptes.config import BlinkMode, ExperimentConfig, PredictionType
+from panoptes.data.statistics import NormalizerStats
 from panoptes.encoders.base import VisionEncoder, build_encoder
 from panoptes.observations import PoseSource, get_variant
 from panoptes.policy.augment import colour_jitter
@@ -46,7 +48,9 @@ class ObservationInputs:
 
 
 class WholeBodyPolicy(nn.Module):
-    def __init__(self, cfg: ExperimentConfig, robot: RobotDescription, stats: dict | None = None) -> None:
+    def __init__(
+        self, cfg: ExperimentConfig, robot: RobotDescription, stats: NormalizerStats | dict | None = None
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.variant = get_variant(cfg.observation.variant)
@@ -110,9 +114,10 @@ class WholeBodyPolicy(nn.Module):
         frozen = sum(p.numel() for p in self.parameters() if not p.requires_grad)
         return trainable, frozen
 
-    def set_stats(self, stats: dict) -> None:
-        """Min-max statistics for joints, actions and poses (docs/contracts.md); stored in the state_dict."""
-        self.normalizer.set_stats(stats)
+    def set_stats(self, stats: NormalizerStats | dict) -> None:
+        """Min-max statistics for joints, actions and poses (a ``NormalizerStats``, or its plain dict);
+        stored in the state_dict."""
+        self.normalizer.set_stats(NormalizerStats.coerce(stats).ranges())
 
     # ---- observations -> memory ---------------------------------------------------------------------
     def image_features(self, images: torch.Tensor, train: bool = False) -> torch.Tensor:
@@ -214,12 +219,13 @@ class WholeBodyPolicy(nn.Module):
         input_noise = noise + diffusion.input_perturbation * torch.randn_like(noise)
         noisy = self.noise_scheduler.add_noise(action, input_noise, steps)
         prediction = self.denoise(noisy, steps, memory, mask)
-        if diffusion.prediction_type == "epsilon":
-            target = noise
-        elif diffusion.prediction_type == "sample":
-            target = action
-        else:  # v_prediction
-            target = self.noise_scheduler.get_velocity(action, noise, steps)
+        match diffusion.prediction_type:
+            case PredictionType.EPSILON:
+                target = noise
+            case PredictionType.SAMPLE:
+                target = action
+            case PredictionType.V_PREDICTION:
+                target = self.noise_scheduler.get_velocity(action, noise, steps)
         loss = F.mse_loss(prediction, target)
         return {"loss": loss, "blink_rate": inputs.dropped.float().mean().detach()}
 
@@ -230,11 +236,25 @@ class WholeBodyPolicy(nn.Module):
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """-> (B, T_p, J) joint targets in model radians. No blink, no jitter. ``obs`` may carry
-        precomputed ``features`` (B, T_o, N, F) instead of ``images`` (see ``image_features``)."""
+        """-> (B, T_p, J) joint targets in model radians. No blink, no jitter, and no dropout: it runs in
+        eval mode whatever mode the module is in, and puts every submodule's mode back afterwards.
+        ``obs`` may carry precomputed ``features`` (B, T_o, N, F) instead of ``images`` (see ``image_features``)."""
         n_steps = self.inference_steps(num_inference_steps)  # checked before any encoding
-        memory, mask = self.observation_memory(obs)
-        return self.sample_actions(memory, mask, num_inference_steps=n_steps, generator=generator)
+        with self.evaluating():
+            memory, mask = self.observation_memory(obs)
+            return self.sample_actions(memory, mask, num_inference_steps=n_steps, generator=generator)
+
+    @contextmanager
+    def evaluating(self) -> Iterator[None]:
+        """Eval mode inside, each submodule's own mode restored on leaving (inference on a module left in
+        training mode otherwise samples with dropout active)."""
+        modes = [(m, m.training) for m in self.modules()]
+        self.eval()
+        try:
+            yield
+        finally:
+            for module, mode in modes:
+                module.training = mode
 
     def inference_steps(self, num_inference_steps: int | None = None) -> int:
         """The DDIM/DDPM step count to sample with: the config's unless given; must be in [1, train_steps]."""
@@ -245,8 +265,9 @@ class WholeBodyPolicy(nn.Module):
 
     def observation_memory(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference memory (B, T_o + T_o * N, d) and key-padding mask from an observation (no blink,
-        no jitter); what ``sample_actions`` conditions on. ``obs`` may carry ``features`` or ``images``."""
-        return self.condition(self.observation_inputs(obs, train=False))
+        no jitter, eval mode); what ``sample_actions`` conditions on. ``obs`` may carry ``features`` or ``images``."""
+        with self.evaluating():
+            return self.condition(self.observation_inputs(obs, train=False))
 
     @torch.no_grad()
     def sample_actions(
@@ -260,7 +281,12 @@ class WholeBodyPolicy(nn.Module):
         """The denoising loop: memory (B, L, d) and mask (B, L) -> (B, T_p, J) model radians.
 
         ``denoise`` replaces ``self.denoise`` for each network evaluation (same signature; an inference
-        engine passes a compiled, autocast or CUDA-graph version); its output is used as float32."""
+        engine passes a compiled, autocast or CUDA-graph version); its output is used as float32. Eval mode
+        (no dropout) while it runs."""
+        with self.evaluating():
+            return self._sample_actions(memory, mask, num_inference_steps, generator, denoise)
+
+    def _sample_actions(self, memory, mask, num_inference_steps, generator, denoise) -> torch.Tensor:
         n_steps = self.inference_steps(num_inference_steps)
         denoise = self.denoise if denoise is None else denoise
         B, device = memory.shape[0], memory.device

@@ -2,7 +2,8 @@
 
 The statistics travel in the ``state_dict`` (so in checkpoints and the EMA copy). A dimension whose
 range is (almost) zero is only centred, not scaled, so it maps to 0 instead of dividing by zero.
-Stats format (docs/contracts.md): ``{"joints": {"min": [J], "max": [J]}, "action": {...}, "pose": {...}}``.
+Statistics: a ``Range`` (or the plain ``{"min": [...], "max": [...]}``) per key; the policy passes
+``NormalizerStats.ranges()`` (``panoptes.data.statistics``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from collections.abc import Mapping
 
 import torch
 from torch import nn
+
+from panoptes.data.statistics import Range
 
 MIN_RANGE = 1e-6  # below this a dimension counts as constant
 
@@ -28,12 +31,14 @@ class MinMaxNormalizer(nn.Module):
         self._fitted = False
         self.register_load_state_dict_post_hook(lambda module, _: module._refresh_fitted())
 
-    def set_stats(self, stats: Mapping[str, Mapping[str, object]]) -> None:
+    def set_stats(self, stats: Mapping[str, Range | Mapping[str, object]]) -> None:
         missing = sorted(set(self.dims) - set(stats))
         if missing:
             raise KeyError(f"normaliser statistics lack {missing}; need {sorted(self.dims)} with 'min' and 'max' each")
         for key, n in self.dims.items():
-            lo, hi = (torch.as_tensor(stats[key][b], dtype=torch.float32).reshape(-1) for b in ("min", "max"))
+            r = stats[key]
+            bounds = (r.min, r.max) if isinstance(r, Range) else (r["min"], r["max"])
+            lo, hi = (torch.as_tensor(b, dtype=torch.float32).reshape(-1) for b in bounds)
             if lo.shape != (n,) or hi.shape != (n,):
                 raise ValueError(f"stats[{key!r}] min/max must have {n} values, got {lo.numel()} and {hi.numel()}")
             if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or (hi < lo).any():

@@ -18,8 +18,8 @@ def ddim(cfg: DiffusionConfig) -> Any:
 
     return DDIMScheduler(
         num_train_timesteps=cfg.train_steps,
-        beta_schedule=cfg.beta_schedule,
-        prediction_type=cfg.prediction_type,
+        beta_schedule=cfg.beta_schedule.value,
+        prediction_type=cfg.prediction_type.value,
         clip_sample=cfg.clip_sample,
         set_alpha_to_one=True,
         steps_offset=0,
@@ -32,8 +32,8 @@ def ddpm(cfg: DiffusionConfig) -> Any:
 
     return DDPMScheduler(
         num_train_timesteps=cfg.train_steps,
-        beta_schedule=cfg.beta_schedule,
-        prediction_type=cfg.prediction_type,
+        beta_schedule=cfg.beta_schedule.value,
+        prediction_type=cfg.prediction_type.value,
         clip_sample=cfg.clip_sample,
         variance_type="fixed_small",
     )

@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from panoptes.config import ExperimentConfig, experiment_from_dict
+from panoptes.data.statistics import NormalizerStats
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
 
@@ -114,7 +115,7 @@ def checkpoint_metadata(cfg: ExperimentConfig, robot: RobotDescription, policy: 
         "description_id": robot.description_id,
         "cameras": list(policy.camera_names),
         "n_joints": robot.n_joints,
-        "stats": stats,
+        "stats": None if stats is None else NormalizerStats.coerce(stats).to_dict(),  # the plain layout
         "encoder": encoder_identity(policy.encoder),
     }
 

@@ -11,25 +11,30 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 
-from panoptes.config import ExperimentConfig
+from panoptes.config import ExperimentConfig, LRSchedule
+from panoptes.data.statistics import NormalizerStats
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot.description import RobotDescription
 from panoptes.training.checkpoint import CHECKPOINT_KEY, finish_checkpoint, restore_frozen_encoder
 
 __all__ = ["CHECKPOINT_KEY", "PolicySystem"]
 
+DIFFUSERS_SCHEDULES = {LRSchedule.COSINE: "cosine", LRSchedule.CONSTANT: "constant_with_warmup"}
+
 
 class PolicySystem(pl.LightningModule):
-    def __init__(self, cfg: ExperimentConfig, robot: RobotDescription, stats: dict | None = None) -> None:
+    def __init__(
+        self, cfg: ExperimentConfig, robot: RobotDescription, stats: NormalizerStats | dict | None = None
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.robot = robot
         self.policy = WholeBodyPolicy(cfg, robot, stats)
-        self.stats = stats
+        self.stats = None if stats is None else NormalizerStats.coerce(stats)
 
-    def set_stats(self, stats: dict) -> None:
-        self.stats = stats
-        self.policy.set_stats(stats)
+    def set_stats(self, stats: NormalizerStats | dict) -> None:
+        self.stats = NormalizerStats.coerce(stats)
+        self.policy.set_stats(self.stats)
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.policy.predict_action(obs)
@@ -60,7 +65,7 @@ class PolicySystem(pl.LightningModule):
         params = [p for p in self.policy.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
         total = max(1, int(self.trainer.estimated_stepping_batches))
-        name = "cosine" if o.schedule == "cosine" else "constant_with_warmup"
+        name = DIFFUSERS_SCHEDULES[o.schedule]
         sched = get_scheduler(name, opt, num_warmup_steps=min(o.warmup_steps, total // 2), num_training_steps=total)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
