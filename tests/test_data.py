@@ -470,17 +470,22 @@ def test_datamodule_image_batches_follow_the_contract(dataset, robot):
 
 
 def test_datamodule_feature_batches(dataset, robot, tmp_path):
-    pytest.importorskip("panoptes.policy.augment")  # the default jitter of the cache's variants
+    from panoptes.policy.augment import CacheJitter
+
     enc = tiny_encoder()
     cfg = experiment(dataset, feature_cache=True, cache_dir=str(tmp_path), feature_jitter_variants=1)
-    dm = DemoDataModule(cfg, robot, encoder=enc)
+    with pytest.raises(ValueError, match="pass jitter= to DemoDataModule"):  # data never imports the policy
+        DemoDataModule(cfg, robot, encoder=enc).prepare_data()
+    with pytest.raises(ValueError, match="pass encoder= to DemoDataModule"):
+        DemoDataModule(cfg, robot, jitter=CacheJitter(cfg.jitter)).prepare_data()
+    dm = DemoDataModule(cfg, robot, encoder=enc, jitter=CacheJitter(cfg.jitter))
     dm.prepare_data()
     dm.setup("fit")
     assert len(dm.feature_cache.built) == 4 and "colour_jitter" in dm.feature_cache.payload["jitter"]
     b = next(iter(dm.train_dataloader()))
     assert set(b) == {"features", "camera_valid", "joints", "action", "episode", "t"}
     assert b["features"].shape == (4, 2, 4, enc.spec.feature_dim) and b["features"].dtype == torch.float32
-    again = DemoDataModule(cfg, robot, encoder=enc)
+    again = DemoDataModule(cfg, robot, encoder=enc, jitter=CacheJitter(cfg.jitter))
     again.setup("fit")  # no prepare_data: setup alone reuses the cache
     assert again.feature_cache.built == [] and len(again.feature_cache.reused) == 4
 

@@ -41,7 +41,6 @@ def test_shards_have_every_camera_at_10_hz_and_validate(dataset):
 
 
 def test_collected_shards_train_for_a_few_steps(dataset, tmp_path):
-    pytest.importorskip("panoptes.training.fit")
     from panoptes.config import experiment_from_dict
     from panoptes.training.fit import train
 
@@ -111,7 +110,6 @@ def test_interrupt_keeps_completed_episodes(tmp_path, monkeypatch):
 
 
 def test_cli_collect_eval_report(tmp_path, capsys):
-    pytest.importorskip("panoptes.cli.main")
     from panoptes.cli.main import main
 
     data, uri = tmp_path / "d", f"sqlite:///{tmp_path}/mlflow.db"

@@ -4,7 +4,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from panoptes.sim.evaluate import EvalConfig, evaluate
 
@@ -69,7 +68,6 @@ def test_reference_rows_run(tmp_path):
 
 
 def test_a_real_tiny_whole_body_policy_runs_closed_loop(tmp_path):
-    pytest.importorskip("panoptes.policy.model")
     import torch
 
     from panoptes.config import experiment_from_dict

@@ -117,13 +117,14 @@ def _system_and_data(cfg):
     import torch
 
     from panoptes.data.datamodule import DemoDataModule
+    from panoptes.policy.augment import CacheJitter
     from panoptes.robot.registry import get_robot
     from panoptes.training.system import PolicySystem
 
     robot = get_robot(cfg.robot)
     torch.manual_seed(0)  # the same random encoder in every process: the cache key matches
     system = PolicySystem(cfg, robot)
-    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder)
+    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
     return system, datamodule
 
 

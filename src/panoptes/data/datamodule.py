@@ -24,12 +24,12 @@ import torch
 
 from panoptes.config import ExperimentConfig
 from panoptes.data.features import (
+    CacheEncoder,
     CacheSettings,
     FeatureCache,
+    FeatureJitter,
     FeatureWindows,
-    JitterFn,
     build_feature_cache,
-    policy_jitter,
 )
 from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.statistics import NormalizerStats, check_robot, compute_statistics
@@ -64,15 +64,18 @@ class DemoDataModule(pl.LightningDataModule):
         self,
         cfg: ExperimentConfig,
         robot: RobotDescription,
-        encoder: torch.nn.Module | None = None,
+        encoder: CacheEncoder | None = None,
         *,
-        jitter: JitterFn | None = None,
+        jitter: FeatureJitter | None = None,
     ) -> None:
+        """``encoder``: the frozen encoder the feature cache runs (``data.feature_cache``); ``jitter``: the
+        colour jitter of its jittered copies (``data.feature_jitter_variants``). ``training/fit.py`` passes
+        the policy's; the data module never builds either."""
         super().__init__()
         self.cfg = cfg
         self.robot = robot
         self.encoder = encoder
-        self._jitter = jitter  # colour jitter for the cache's variants; default panoptes.policy.augment
+        self.jitter = jitter
         self.variant = get_variant(cfg.observation.variant)
         self.variant.check(robot)
         self.camera_names: list[str] = list(self.variant.cameras)
@@ -158,36 +161,30 @@ class DemoDataModule(pl.LightningDataModule):
 
     def _build_cache(self) -> FeatureCache:
         d = self.cfg.data
-        jitter, jitter_id = None, None
-        if d.feature_jitter_variants:
-            if self._jitter is not None:
-                jitter, jitter_id = (
-                    self._jitter,
-                    f"{getattr(self._jitter, '__module__', '?')}.{getattr(self._jitter, '__qualname__', repr(self._jitter))}",
-                )
-            else:
-                jitter, jitter_id = policy_jitter(self.cfg.jitter)
+        if d.feature_jitter_variants and self.jitter is None:
+            raise ValueError(
+                f"data.feature_jitter_variants={d.feature_jitter_variants} needs the colour jitter of the jittered "
+                "copies: pass jitter= to DemoDataModule (training passes panoptes.policy.augment.CacheJitter), or set "
+                "data.feature_jitter_variants=0"
+            )
+        jitter = self.jitter if d.feature_jitter_variants else None
         settings = CacheSettings(
             cameras=tuple(self.camera_names),
             center_crop=self.cfg.observation.center_crop,
             precision=d.feature_precision,
             jitter_variants=d.feature_jitter_variants,
-            jitter_id=jitter_id,
+            jitter_id=jitter.identity if jitter is not None else None,
             decode_batch=d.decode_batch,
             skip_corrupt=d.skip_corrupt,
         )
         return build_feature_cache(self.root, self._encoder(), settings, cache_dir=d.cache_dir, jitter=jitter)
 
-    def _encoder(self) -> torch.nn.Module:
+    def _encoder(self) -> CacheEncoder:
         if self.encoder is None:
-            try:
-                from panoptes.encoders import build_encoder
-            except ImportError as e:
-                raise RuntimeError(
-                    f"data.feature_cache needs an encoder and panoptes.encoders.build_encoder is unavailable ({e}); "
-                    "pass encoder= to DemoDataModule"
-                ) from e
-            self.encoder = build_encoder(self.cfg.encoder, center_crop=self.cfg.observation.center_crop)
+            raise ValueError(
+                "data.feature_cache=true needs the frozen encoder to run over the frames: pass encoder= to "
+                "DemoDataModule (training passes the policy's), or set data.feature_cache=false"
+            )
         return self.encoder
 
     def _rank_world(self) -> tuple[int, int]:

@@ -36,7 +36,6 @@ added). Each episode folder is built under a temporary name and renamed into pla
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import logging
 import os
@@ -46,7 +45,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -68,30 +67,32 @@ def _digest(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def policy_jitter(jitter_cfg: Any) -> tuple[JitterFn, str]:
-    """The policy's colour jitter as the cache's hook, and its identity for the key.
+class CacheEncoder(Protocol):
+    """What the cache needs of an encoder (a ``panoptes.encoders.VisionEncoder`` is one; training passes
+    the policy's own in, so data never imports the encoders): ``spec.input_size``/``spec.feature_dim``,
+    ``identity()`` for the key, ``resize``/``normalize``/``__call__``, and an ``nn.Module``'s mode and
+    parameters."""
 
-    Expects ``panoptes.policy.augment.colour_jitter(images, cfg, generator=None) -> images`` on float
-    (M, 3, S, S) in [0, 1], drawing independent parameters per image.
-    """
-    try:
-        augment = importlib.import_module("panoptes.policy.augment")
-    except ModuleNotFoundError as e:
-        if e.name not in ("panoptes.policy", "panoptes.policy.augment"):
-            raise
-        raise RuntimeError(
-            "data.feature_jitter_variants > 0 needs the policy's colour jitter (panoptes.policy.augment), which is "
-            "not in this tree; set data.feature_jitter_variants=0, or pass jitter= to DemoDataModule"
-        ) from None
-    fn = getattr(augment, "colour_jitter", None)
-    if fn is None:
-        raise RuntimeError(
-            "panoptes.policy.augment has no colour_jitter(images, cfg, generator=None); pass jitter= to DemoDataModule"
-        )
-    fields = {k: getattr(jitter_cfg, k) for k in ("brightness", "contrast", "saturation", "hue")}
-    return (
-        lambda x, g: fn(x, jitter_cfg, generator=g)
-    ), f"panoptes.policy.augment.colour_jitter{json.dumps(fields, sort_keys=True)}"
+    spec: Any  # has input_size and feature_dim
+    training: bool
+
+    def identity(self) -> dict[str, Any]: ...
+    def resize(self, images: torch.Tensor) -> torch.Tensor: ...
+    def normalize(self, x: torch.Tensor) -> torch.Tensor: ...
+    def __call__(self, pixels: torch.Tensor) -> torch.Tensor: ...
+    def parameters(self) -> Iterator[torch.nn.Parameter]: ...
+    def eval(self) -> Any: ...
+    def train(self, mode: bool = True) -> Any: ...
+
+
+class FeatureJitter(Protocol):
+    """The colour jitter of the cache's jittered copies (``panoptes.policy.augment.CacheJitter`` is the
+    policy's, passed in by training): float (M, 3, S, S) in [0, 1] -> same, one draw per image from
+    ``generator``; ``identity`` names the function and its settings (part of the cache key)."""
+
+    identity: str
+
+    def __call__(self, images: torch.Tensor, generator: torch.Generator) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -140,7 +141,7 @@ class FeatureCache:
     stats: LoaderStats = field(default_factory=LoaderStats)  # corruption met while building
 
 
-def cache_key(encoder: Any, settings: CacheSettings, root: Path) -> tuple[str, dict[str, Any]]:
+def cache_key(encoder: CacheEncoder, settings: CacheSettings, root: Path) -> tuple[str, dict[str, Any]]:
     payload = {
         "format": FORMAT_VERSION,
         "encoder": encoder.identity(),
@@ -162,7 +163,7 @@ def content_key(entry: dict[str, Any], shard: Path) -> str:
 
 def build_feature_cache(
     root: str | os.PathLike,
-    encoder: Any,
+    encoder: CacheEncoder,
     settings: CacheSettings,
     *,
     cache_dir: str | os.PathLike | None = None,
@@ -232,7 +233,7 @@ def _alive(pid: int) -> bool:
 def _build_episode(
     src: EpisodeSource,
     final: Path,
-    encoder: Any,
+    encoder: CacheEncoder,
     settings: CacheSettings,
     jitter: JitterFn | None,
     image_hw: tuple[int, int] | None,
@@ -256,7 +257,7 @@ def _build_episode(
 def _compute_episode(
     src: EpisodeSource,
     out: Path,
-    encoder: Any,
+    encoder: CacheEncoder,
     settings: CacheSettings,
     jitter: JitterFn | None,
     image_hw: tuple[int, int] | None,
@@ -329,7 +330,7 @@ def _error_record(index: int, err: Exception, stats: LoaderStats) -> dict[str, A
 
 
 def _encode(
-    encoder: Any,
+    encoder: CacheEncoder,
     images: np.ndarray,
     n_variants: int,
     jitter: JitterFn | None,

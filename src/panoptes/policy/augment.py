@@ -8,6 +8,9 @@ Inputs and outputs are float RGB in [0, 1], (N, 3, H, W).
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
+
 import torch
 
 from panoptes.config import JitterConfig
@@ -33,6 +36,22 @@ def sample_factors(n: int, cfg: JitterConfig, *, device=None, generator: torch.G
 def colour_jitter(x: torch.Tensor, cfg: JitterConfig, generator: torch.Generator | None = None) -> torch.Tensor:
     """(N, 3, H, W) in [0, 1] -> jittered, factors drawn per image."""
     return adjust(x, **sample_factors(x.shape[0], cfg, device=x.device, generator=generator))
+
+
+@dataclass(frozen=True)
+class CacheJitter:
+    """``colour_jitter`` as the feature cache's hook (``panoptes.data.features.FeatureJitter``): training
+    passes it to the data module, so the data room never imports the policy."""
+
+    cfg: JitterConfig
+
+    @property
+    def identity(self) -> str:
+        fields = {k: getattr(self.cfg, k) for k in ("brightness", "contrast", "saturation", "hue")}
+        return f"panoptes.policy.augment.colour_jitter{json.dumps(fields, sort_keys=True)}"
+
+    def __call__(self, images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        return colour_jitter(images, self.cfg, generator=generator)
 
 
 def adjust(

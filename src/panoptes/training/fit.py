@@ -115,6 +115,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 
     from panoptes.data.datamodule import DemoDataModule
+    from panoptes.policy.augment import CacheJitter
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
@@ -125,7 +126,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
     system = PolicySystem(cfg, robot)
-    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder)
+    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
     datamodule.setup("fit")
     system.set_stats(datamodule.stats)
 
