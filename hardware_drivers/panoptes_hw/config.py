@@ -157,12 +157,31 @@ def _resolve(base: Path, path: str | None) -> str | None:
     return str((base / path).resolve())
 
 
+def _servo_ids_from_description(data: dict[str, Any], base: Path) -> None:
+    """An arm that lists no ``ids`` gets one servo per joint of the robot description, ids 0..J-1."""
+    arms = [data.get(k) for k in ("follower", "leader")]
+    if not any(isinstance(a, dict) and "ids" not in a for a in arms):
+        return
+    from panoptes.robot import get_robot
+    from panoptes.robot.layout import is_layout_path
+
+    name = str(data.get("robot", HardwareConfig.robot))
+    if is_layout_path(name) and not Path(name).is_absolute():
+        name = str(base / name)  # a layout file next to the hardware config
+        data["robot"] = name
+    n_joints = get_robot(name).n_joints
+    for arm in arms:
+        if isinstance(arm, dict) and "ids" not in arm:
+            arm["ids"] = list(range(n_joints))
+
+
 def load_hardware_config(path: str | Path, overrides: list[str] = ()) -> HardwareConfig:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"hardware config {path} does not exist (examples: hardware_drivers/configs/)")
     data = yaml.safe_load(path.read_text()) or {}
     data = apply_overrides(data, list(overrides))
+    _servo_ids_from_description(data, path.resolve().parent)
     cfg = build(HardwareConfig, data, path.name)
     base = path.resolve().parent
     for arm in (cfg.follower, cfg.leader):

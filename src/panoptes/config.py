@@ -238,7 +238,7 @@ class TrackingConfig:
 class ExperimentConfig:
     name: str
     task: str = "sweep"
-    robot: str = "robopanoptes"
+    robot: str = "robopanoptes"  # a registered robot, or a layout file (.yaml) loaded by path
     output_dir: str = "runs"
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
@@ -428,4 +428,10 @@ def check_catalogue_names(cfg: ExperimentConfig) -> None:
     catalogue.pose_encodings.get(cfg.pose.name)
     catalogue.observations.get(cfg.observation.variant)
     catalogue.tasks.get(cfg.task)
-    catalogue.robots.get(cfg.robot)
+    if cfg.robot.endswith((".yaml", ".yml")):  # a robot layout file (panoptes.robot.layout), loaded by path
+        if not Path(cfg.robot).is_file():
+            raise FileNotFoundError(
+                f"robot layout {cfg.robot} does not exist (robot: a registered name or a .yaml file)"
+            )
+    else:
+        catalogue.robots.get(cfg.robot)

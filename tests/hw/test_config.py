@@ -41,3 +41,20 @@ def test_overrides_unknown_keys_and_bad_values(tmp_path, robot):
     bad.write_text(yaml.safe_dump({"follower": {"port": "/dev/x"}, "teleop": {"obs_hz": 7}}))
     with pytest.raises(ValueError, match="whole number"):
         load_hardware_config(bad)
+
+
+def test_servo_ids_default_to_one_per_joint_of_the_description(tmp_path):
+    from panoptes.robot import get_robot
+
+    layout = Path(__file__).parents[1] / "layouts" / "snake5.yaml"
+    (tmp_path / "snake5.yaml").write_text(layout.read_text())
+    path = tmp_path / "hw.yaml"
+    path.write_text(
+        yaml.safe_dump({"robot": "snake5.yaml", "follower": {"port": "/dev/x"}, "leader": {"port": "/dev/y"}})
+    )
+    cfg = load_hardware_config(path)
+    assert cfg.robot == str(tmp_path / "snake5.yaml")  # resolved against the config's folder
+    assert cfg.follower.ids == cfg.leader.ids == (0, 1, 2, 3, 4)
+    cfg.check(get_robot(cfg.robot))
+    path.write_text(yaml.safe_dump({"follower": {"port": "/dev/x"}}))
+    assert load_hardware_config(path).follower.ids == tuple(range(9))  # robopanoptes

@@ -23,6 +23,7 @@ import numpy as np
 
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
+from panoptes.robot.registry import get_robot
 from panoptes.sim.env import SimConfig, SimRobot
 from panoptes.sim.experts import make_expert
 
@@ -30,6 +31,7 @@ from panoptes.sim.experts import make_expert
 @dataclass(frozen=True, kw_only=True)
 class CollectConfig:
     task: str = "sweep"
+    robot: str = "robopanoptes"  # a registered robot or a layout file (panoptes.robot.get_robot)
     episodes: int = 10
     out: str = "data/sweep"
     seed: int = 0  # episode k uses seed + k
@@ -129,7 +131,7 @@ def collect(cfg: CollectConfig) -> CollectSummary:
     default_gl()
 
     task = get_task(cfg.task, **cfg.task_overrides)
-    env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height))
+    env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height), get_robot(cfg.robot))
     writer = ShardWriter(
         Path(cfg.out),
         robot=env.robot,
@@ -213,7 +215,9 @@ def _worker_init(cfg: CollectConfig) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     global _WORKER_ENV, _WORKER_NOISE
     _WORKER_NOISE = (cfg.action_noise, cfg.noise_tau_s)
-    _WORKER_ENV = SimRobot(get_task(cfg.task, **cfg.task_overrides), SimConfig(width=cfg.width, height=cfg.height))
+    _WORKER_ENV = SimRobot(
+        get_task(cfg.task, **cfg.task_overrides), SimConfig(width=cfg.width, height=cfg.height), get_robot(cfg.robot)
+    )
 
 
 def _worker_episode(seed: int) -> tuple[int, float, list[StepRecord]]:

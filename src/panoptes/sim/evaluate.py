@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from panoptes.robot.description import RobotDescription
+from panoptes.robot.registry import get_robot
 from panoptes.runtime.faults import FaultyFrameSource
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
@@ -34,6 +36,7 @@ SHEET_CAMERA = "top_down"
 @dataclass(frozen=True, kw_only=True)
 class EvalConfig:
     task: str = "sweep"
+    robot: str = "robopanoptes"  # for reference rows and policy objects; a checkpoint brings its own
     scenario: str = "nominal"
     episodes: int = 10
     seed: int = 100_000  # episode k uses seed + k; collection uses small seeds, so they never meet
@@ -69,12 +72,14 @@ class EpisodeResult:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolicy | str, str, str]:
-    """-> (policy or reference name, variant label, blink mode)."""
+def resolve_policy(
+    spec: str | ChunkPolicy, cfg: EvalConfig
+) -> tuple[ChunkPolicy | str, str, str, RobotDescription | None]:
+    """-> (policy or reference name, variant label, blink mode, the robot a checkpoint was trained for)."""
     if not isinstance(spec, str):
-        return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask"
+        return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask", None
     if spec in (EXPERT, DO_NOTHING):
-        return spec, cfg.variant or spec, cfg.blink_mode or "mask"
+        return spec, cfg.variant or spec, cfg.blink_mode or "mask", None
     from panoptes.runtime.inference import InferenceEngine
     from panoptes.training.checkpoint import load_policy
 
@@ -82,7 +87,7 @@ def resolve_policy(spec: str | ChunkPolicy, cfg: EvalConfig) -> tuple[ChunkPolic
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
     # The deployment path (bf16 where the CPU has AMX, cached cross-attention K/V, rolling feature cache).
     # The runner prefetches the older step of each chunk's window, so a chunk call encodes one step.
-    return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink
+    return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink, loaded.robot
 
 
 def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
@@ -92,12 +97,14 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     default_gl()  # before the policy's kinematics import mujoco
 
     scenario = get_scenario(cfg.scenario)
-    policy, variant, blink = resolve_policy(spec, cfg)
+    policy, variant, blink, trained_for = resolve_policy(spec, cfg)
     task = get_task(cfg.task, **{**scenario.task_overrides, **cfg.task_overrides})
+    robot = trained_for or get_robot(cfg.robot)
     if policy == DO_NOTHING:
-        policy = HoldPolicy(camera_names=["head_tip"])
+        policy = HoldPolicy(camera_names=[robot.cameras[0].name])  # RoboPanoptes: head_tip
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
-    env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance))
+    sim_config = SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance)
+    env = SimRobot(task, sim_config, robot)
     out = Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
     out.mkdir(parents=True, exist_ok=True)
     episodes = []

@@ -69,7 +69,7 @@ def load_policy(
     ckpt = read_checkpoint(path)
     meta = ckpt[CHECKPOINT_KEY]
     cfg = experiment_from_dict(meta["config"])
-    robot = robot or get_robot(meta["robot"])
+    robot = robot or get_robot(cfg.robot)  # the name it was trained with, or its layout file
     if robot.description_id != meta["description_id"]:
         raise CheckpointError(
             f"{path} was trained for robot {meta['description_id']}, but this robot is {robot.description_id}; "
