@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import queue
-import signal
 import sys
 import time
 from contextlib import ExitStack
@@ -24,12 +24,28 @@ def _known_errors() -> tuple[type[BaseException], ...]:
 
 
 def _sigterm_as_interrupt() -> None:
-    """`kill` (SIGTERM) unwinds like Ctrl-C, so the follower's torque goes off on the way out."""
+    """`kill` (SIGTERM) unwinds like Ctrl-C, so the follower's torque goes off on the way out; both
+    wait for the bus transaction in progress to end (``panoptes_hw.interrupts``)."""
+    from panoptes_hw import interrupts
 
-    def handler(signum, frame):
-        raise KeyboardInterrupt
+    interrupts.install()
 
-    signal.signal(signal.SIGTERM, handler)
+
+def _print_error(error: BaseException) -> None:
+    """A torque-off that could not be confirmed is printed in red: the arm may still be live."""
+    from panoptes_hw.dynamixel.errors import TorqueOffError
+
+    if isinstance(error, TorqueOffError):
+        red, plain = ("", "") if os.environ.get("NO_COLOR") else ("\033[1;31m", "\033[0m")
+        print(f"{red}DANGER: {error}{plain}", file=sys.stderr, flush=True)
+    else:
+        print(f"error: {error}", file=sys.stderr)
+
+
+def _interrupt_code(error: BaseException | None) -> int:
+    from panoptes_hw.interrupts import exit_code
+
+    return exit_code(error) if error is not None else 130
 
 
 def _ask_keep(prompt: str, choice: InterruptChoice) -> bool:
@@ -96,7 +112,7 @@ def cmd_teleop_record(args) -> int:
     _sigterm_as_interrupt()
     events: queue.Queue = queue.Queue()
     session = None
-    interrupted, error = False, None
+    interrupted, error = None, None
     print(f"recording into {writer.root} ({writer.n_episodes} episodes there). {TELEOP_HELP}", file=sys.stderr)
     try:
         with ExitStack() as stack:
@@ -118,8 +134,8 @@ def cmd_teleop_record(args) -> int:
             print("moving the follower slowly to the leader's pose...", file=sys.stderr)
             session.prepare()
             session.run()
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as e:
+        interrupted = e
     except _known_errors() as e:
         error = e
     # The arms are closed here (follower torque off) and the cameras stopped, whatever happened.
@@ -138,9 +154,9 @@ def cmd_teleop_record(args) -> int:
         for f in s.faults:
             print(f"fault during the session: {f}", file=sys.stderr)
     if error is not None:
-        print(f"error: {error}", file=sys.stderr)
+        _print_error(error)
         return 1
-    return 130 if interrupted else 0
+    return _interrupt_code(interrupted) if interrupted is not None else 0
 
 
 # ---- teleop calibrate ---------------------------------------------------------------------------
@@ -182,8 +198,10 @@ def cmd_teleop_calibrate(args) -> int:
             home_ticks=home,
             positive_ticks=bent,
         )
+    except KeyboardInterrupt as e:
+        return _interrupt_code(e)
     except _known_errors() as e:
-        print(f"error: {e}", file=sys.stderr)
+        _print_error(e)
         return 1
     path = cal.save(out)
     for j in cal.joints:
@@ -256,7 +274,7 @@ def cmd_rollout(args) -> int:
     events: queue.Queue = queue.Queue()
     _sigterm_as_interrupt()
     print("keys: space or e EMERGENCY STOP (torque off) | q end the rollout | Ctrl-C abort", file=sys.stderr)
-    interrupted, error, result = False, None, None
+    interrupted, error, result = None, None, None
     try:
         with PanoptesRobot(cfg, robot) as real, KeyReader(events, keys):
             _warn_latency(real.follower)
@@ -269,8 +287,8 @@ def cmd_rollout(args) -> int:
                 blink_mode=loaded.cfg.blink.mode.value,
                 stream=stream,
             )
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as e:
+        interrupted = e
     except _known_errors() as e:
         error = e
     if stream is not None:
@@ -292,9 +310,9 @@ def cmd_rollout(args) -> int:
             file=sys.stderr,
         )
     if error is not None:
-        print(f"error: {error}", file=sys.stderr)
+        _print_error(error)
         return 1
-    return 130 if interrupted else 0
+    return _interrupt_code(interrupted) if interrupted is not None else 0
 
 
 # ---- hw bench / hw emulator ---------------------------------------------------------------------

@@ -18,6 +18,7 @@ from panoptes_hw.dynamixel import (
     Reg,
     ServoFaultError,
     SetupError,
+    TorqueOffError,
 )
 from panoptes_hw.dynamixel.arm import ArmConfig
 from panoptes_hw.dynamixel.calibration import JointCalibration
@@ -199,5 +200,7 @@ def test_an_unplugged_adapter_is_a_communication_error_and_exit_still_works(robo
     chain.stop()  # the U2D2 is pulled out
     with pytest.raises(CommunicationError, match="serial port is gone|failed after"):
         arm.read_state()
-    arm.disconnect()  # logs that the torque could not be confirmed off; does not raise
+    with pytest.raises(TorqueOffError, match=r"servos \[0, 1, 2, 3, 4, 5, 6, 7, 8\].*serial port is gone") as e:
+        arm.disconnect()  # the torque cannot be confirmed off: it says so, naming every servo
+    assert e.value.servo_ids == tuple(range(9))
     assert not arm.bus.connected

@@ -12,6 +12,7 @@ from panoptes_hw.dynamixel.errors import (
     ServoFaultError,
     SetupError,
     StatusPacketError,
+    TorqueOffError,
 )
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "ServoFaultError",
     "SetupError",
     "StatusPacketError",
+    "TorqueOffError",
     "calibrate",
     "get_control_table",
     "identity_calibration",

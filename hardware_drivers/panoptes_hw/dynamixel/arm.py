@@ -17,7 +17,8 @@ import numpy as np
 
 from panoptes.robot.description import RobotDescription
 from panoptes.runtime.interfaces import Clock, JointState
-from panoptes_hw.dynamixel.bus import BusConfig, DynamixelBus
+from panoptes_hw import interrupts
+from panoptes_hw.dynamixel.bus import COMM_TX_FAIL, BusConfig, DynamixelBus
 from panoptes_hw.dynamixel.calibration import ArmCalibration
 from panoptes_hw.dynamixel.control_table import (
     STATE_REGISTERS,
@@ -29,9 +30,11 @@ from panoptes_hw.dynamixel.control_table import (
 from panoptes_hw.dynamixel.errors import (
     CalibrationError,
     CommunicationError,
+    DynamixelError,
     ServoFault,
     ServoFaultError,
     SetupError,
+    TorqueOffError,
 )
 from panoptes_hw.dynamixel.latency import LatencyTimerCheck, check_latency_timer
 
@@ -142,34 +145,77 @@ class DynamixelArm:
                 self.calibration.check_matches(
                     self.config.ids, self.joint_names, self.config.model, self.config.calibration or "(given)"
                 )
-        except BaseException:
+        except Exception:
             self.bus.disconnect()
             raise
+        except BaseException:  # interrupted while setting up: the full torque-off path
+            self.disconnect()
+            raise
+
+    TORQUE_OFF_ROUNDS = 3
 
     def disconnect(self) -> None:
-        """Torque off on every servo (one broadcast packet, then read back), then close the port."""
+        """Torque off on every servo, confirmed by reading Torque Enable back from each, then close
+        the port. Signals that arrive meanwhile wait until the port is closed. A servo whose torque
+        cannot be confirmed off raises ``TorqueOffError`` naming it (after the port is closed)."""
         if not self.bus.connected:
             return
-        try:
-            self.bus.sync_write(self.table[Reg.TORQUE_ENABLE], {i: 0 for i in self.config.ids})
-            still_on = []
-            for i in self.config.ids:
+        with interrupts.held(f"turning the torque off on arm {self.config.name!r}", deliver=False):
+            try:
+                still_on = self._torque_off()
+            finally:
+                self.torque_enabled = False
+                self.bus.disconnect()
+        if still_on:
+            interrupts.clear_pending()  # exit non-zero for this, not as an interrupt
+            ids = sorted(still_on)
+            why: dict[str, list[int]] = {}
+            for i in ids:
+                why.setdefault(still_on[i], []).append(i)
+            text = (
+                f"arm {self.config.name!r}: could not confirm torque off on servos {ids} "
+                f"({'; '.join(f'servos {v}: {k}' for k, v in why.items())}). "
+                "SWITCH THE ARM'S POWER OFF before touching it."
+            )
+            logger.error(text)
+            raise TorqueOffError(text, servo_ids=tuple(ids))
+        interrupts.deliver_pending()
+
+    def _torque_off(self) -> dict[int, str]:
+        """Turn the torque off and read it back, up to ``TORQUE_OFF_ROUNDS`` times: the servos not
+        confirmed off, each with why."""
+        reg = self.table[Reg.TORQUE_ENABLE]
+        self.bus.reset_port()  # a transaction cut short leaves the SDK "in use" and stale replies
+        left: dict[int, str] = dict.fromkeys(self.config.ids, "not read back")
+        for n in range(self.TORQUE_OFF_ROUNDS):
+            try:
+                if n == 0:
+                    self.bus.sync_write(reg, dict.fromkeys(left, 0))  # one packet: every servo at once
+                else:
+                    for i in list(left):
+                        try:
+                            self.bus.write(i, reg, 0)
+                        except DynamixelError as e:
+                            left[i] = str(e)
+            except DynamixelError as e:
+                logger.warning("arm %s: torque-off sync write failed (%s); writing servo by servo", self.config.name, e)
+            for i in list(left):
                 try:
-                    if self.bus.read(i, self.table[Reg.TORQUE_ENABLE]) != 0:
-                        still_on.append(i)
-                except CommunicationError:
-                    still_on.append(i)
-            if still_on:
-                logger.error(
-                    "arm %s: could not confirm torque off on servos %s; switch the arm's power off",
-                    self.config.name,
-                    still_on,
-                )
-        except Exception as e:
-            logger.error("arm %s: turning the torque off failed (%s); switch the arm's power off", self.config.name, e)
-        finally:
-            self.torque_enabled = False
-            self.bus.disconnect()
+                    value = self.bus.read(i, reg)
+                except CommunicationError as e:
+                    left[i] = "the serial port is gone" if e.result == COMM_TX_FAIL else "do not answer"
+                    continue
+                except DynamixelError as e:
+                    left[i] = str(e)
+                    continue
+                if value == 0:
+                    del left[i]
+                else:
+                    left[i] = f"Torque Enable reads {value}"
+            if not left:
+                return left
+            self.bus.reset_port()
+        return left
 
     def __enter__(self) -> DynamixelArm:
         self.connect()

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from panoptes_hw import interrupts
 from panoptes_hw.deps import require
 from panoptes_hw.dynamixel.control_table import ControlTable, Register
 from panoptes_hw.dynamixel.errors import CommunicationError, StatusPacketError
@@ -108,6 +109,7 @@ class DynamixelBus:
         self._ph: Any = None
         self._lock = threading.RLock()
         self._sync_reads: dict[tuple, Any] = {}
+        self._dirty = False  # a transaction was cut short: stale bytes may still arrive
 
     # ---- lifecycle ----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -132,6 +134,30 @@ class DynamixelBus:
             handler.closePort()
             raise ConnectionError(f"could not set {port} to {self.config.baudrate} bit/s")
         self._sdk, self._port, self._ph = sdk, handler, sdk.PacketHandler(2.0)
+
+    def reset_port(self) -> None:
+        """Undo what a transaction cut short (by an exception or a signal) leaves behind: the SDK's
+        "port in use" flag and replies still arriving. Then the next packet starts clean."""
+        port = self._port
+        if port is None:
+            return
+        port.is_using = False
+        try:
+            quiet_since = deadline = time.monotonic()
+            deadline += 0.05
+            while (now := time.monotonic()) < deadline:
+                n = port.getBytesAvailable()
+                if n:
+                    port.readPort(n)
+                    quiet_since = now
+                elif now - quiet_since > 0.003:  # 3 ms without a byte: the replies are over
+                    break
+                else:
+                    time.sleep(0.0005)
+            port.clearPort()
+        except PORT_ERRORS:
+            pass  # the adapter is gone; the next transaction says so
+        self._dirty = False
 
     def disconnect(self) -> None:
         try:
@@ -161,28 +187,41 @@ class DynamixelBus:
     def _transact(self, what: str, ids: Sequence[int], attempt: Callable[[], tuple[int, T, int | None]]) -> T:
         """Run ``attempt`` (-> (sdk result, value, id that failed or None)) with bounded retries."""
         self._require()
+        with interrupts.held(what), self._lock:
+            if self._dirty:
+                self.reset_port()
+            try:
+                return self._attempts(what, ids, attempt)
+            except BaseException:  # KeyboardInterrupt included: never leave the port "in use"
+                if self._port is not None:
+                    self._port.is_using = False
+                self._dirty = True
+                raise
+
+    def _attempts(self, what: str, ids: Sequence[int], attempt: Callable[[], tuple[int, T, int | None]]) -> T:
         tries = 1 + self.config.retries
         result, culprit = COMM_SUCCESS, None
-        with self._lock:
-            for n in range(tries):
-                self.stats.transactions += 1
-                try:
-                    result, value, culprit = attempt()
-                except PORT_ERRORS as e:  # the adapter is gone
-                    self._port.is_using = False
-                    self.stats.failures += 1
-                    raise CommunicationError(
-                        f"{what} on {self.config.port} failed: the serial port is gone ({e}). Is the U2D2 unplugged?",
-                        servo_ids=tuple(ids),
-                        result=COMM_TX_FAIL,
-                        attempts=n + 1,
-                    ) from e
-                if result == COMM_SUCCESS:
-                    return value
-                if result not in RETRYABLE:
-                    break
-                if n + 1 < tries:
-                    self.stats.retries += 1
+        for n in range(tries):
+            self.stats.transactions += 1
+            try:
+                result, value, culprit = attempt()
+            except PORT_ERRORS as e:  # the adapter is gone
+                self.stats.failures += 1
+                raise CommunicationError(
+                    f"{what} on {self.config.port} failed: the serial port is gone ({e}). Is the U2D2 unplugged?",
+                    servo_ids=tuple(ids),
+                    result=COMM_TX_FAIL,
+                    attempts=n + 1,
+                ) from e
+            if result == COMM_SUCCESS:
+                return value
+            if result not in RETRYABLE:
+                break
+            if n + 1 < tries:
+                self.stats.retries += 1
+                # A reply that missed its deadline may still come: let it pass, or the retry would
+                # take it for its own answer and every later read would be off by one.
+                self.reset_port()
         self.stats.failures += 1
         text = self._ph.getTxRxResult(result) if self._ph is not None else str(result)
         who = f"servo {culprit}" if culprit is not None else f"servos {list(ids)}"

@@ -43,6 +43,14 @@ class SetupError(DynamixelError):
     """The chain is not what the config says, or a value did not read back as written."""
 
 
+class TorqueOffError(DynamixelError):
+    """Turning the torque off could not be confirmed: these servos may still hold torque."""
+
+    def __init__(self, message: str, *, servo_ids: tuple[int, ...]) -> None:
+        super().__init__(message)
+        self.servo_ids = servo_ids
+
+
 class CalibrationError(DynamixelError):
     """The calibration file is missing, malformed, or made for other servos."""
 

@@ -65,6 +65,9 @@ class ServoChain:
         self._drop = _Budget()
         self._corrupt = _Budget()
         self.hand_motion: Callable[[float], Sequence[float]] | None = None  # t -> ticks for every servo
+        # Called with each instruction packet before it is handled; returns seconds to wait before
+        # handling it (the host is then inside that transaction, waiting for the replies), or None.
+        self.on_instruction: Callable[[Packet], float | None] | None = None
         self.log = TrafficLog()
         self._master = self._slave = -1
         self._thread: threading.Thread | None = None
@@ -210,6 +213,11 @@ class ServoChain:
             pass  # the host closed the port
 
     def _handle(self, pkt: Packet) -> None:
+        hook = self.on_instruction
+        if hook is not None:
+            stall = hook(pkt)
+            if stall:
+                time.sleep(stall)
         with self._lock:
             now = time.monotonic()
             self._advance(now)
