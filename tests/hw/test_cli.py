@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -48,31 +49,39 @@ def _read_until(fd: int, needle: str, timeout_s: float = 30.0) -> str:
     return text
 
 
-def test_teleop_record_from_the_keyboard(robot, tmp_path):
+def _teleop_config(tmp_path: Path, robot, leader: ServoChain, follower: ServoChain) -> tuple[Path, dict]:
     cal = {}
     for arm in ("leader", "follower"):
         cal[arm] = identity_calibration(
             arm=arm, model="XC330-M288-T", ticks_per_turn=4096, servo_ids=range(9), joint_names=robot.joint_names
         ).save(tmp_path / f"{arm}.json")
+    cfg = {
+        "follower": {"port": follower.port, "calibration": "follower.json", "approach_velocity": 4.0},
+        "leader": {"name": "leader", "port": leader.port, "calibration": "leader.json"},
+        "cameras": {
+            "devices": [{"name": n, "source": "fake", "width": 32, "height": 24} for n in ("head_tip", "head_front")]
+        },
+        "teleop": {"output": str(tmp_path / "demos")},
+    }
+    (tmp_path / "hw.yaml").write_text(yaml.safe_dump(cfg))
+    return tmp_path / "hw.yaml", cal
+
+
+def _spawn(argv: list[str]) -> tuple[subprocess.Popen, int]:
+    """The CLI with a pseudo-terminal as its terminal: (process, our end of the terminal)."""
+    master, slave = os.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "panoptes.cli.main", *argv], stdin=slave, stdout=slave, stderr=slave, close_fds=True
+    )
+    os.close(slave)
+    return proc, master
+
+
+def test_teleop_record_from_the_keyboard(robot, tmp_path):
     with ServoChain() as leader, ServoChain() as follower:
         leader.hand_motion = lambda t: [2048 + 100 * math.sin(t + k) for k in range(9)]
-        cfg = {
-            "follower": {"port": follower.port, "calibration": "follower.json", "approach_velocity": 4.0},
-            "leader": {"name": "leader", "port": leader.port, "calibration": "leader.json"},
-            "cameras": {
-                "devices": [
-                    {"name": n, "source": "fake", "width": 32, "height": 24} for n in ("head_tip", "head_front")
-                ]
-            },
-            "teleop": {"output": str(tmp_path / "demos")},
-        }
-        (tmp_path / "hw.yaml").write_text(yaml.safe_dump(cfg))
-        master, slave = os.openpty()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "panoptes.cli.main", "teleop", "record", "--config", str(tmp_path / "hw.yaml")],
-            stdin=slave, stdout=slave, stderr=slave, close_fds=True,
-        )  # fmt: skip
-        os.close(slave)
+        config, cal = _teleop_config(tmp_path, robot, leader, follower)
+        proc, master = _spawn(["teleop", "record", "--config", str(config)])
         try:
             _read_until(master, "moving the follower")
             _read_until(master, "IDLE")
@@ -91,3 +100,45 @@ def test_teleop_record_from_the_keyboard(robot, tmp_path):
     manifest = read_manifest(tmp_path / "demos")
     assert manifest["n_episodes"] == 1 and manifest["episodes"][0]["length"] >= 12
     assert Path(cal["leader"]).exists()
+
+
+def test_sigterm_mid_session_exits_143_with_the_torque_off(robot, tmp_path):
+    with ServoChain() as leader, ServoChain() as follower:
+        config, _ = _teleop_config(tmp_path, robot, leader, follower)
+        proc, master = _spawn(["teleop", "record", "--config", str(config), "--on-interrupt", "discard"])
+        try:
+            _read_until(master, "IDLE")
+            os.write(master, b"s")
+            _read_until(master, "RECORDING")
+            proc.send_signal(signal.SIGTERM)
+            out = _read_until(master, "discarded 1")
+            assert proc.wait(timeout=20) == 143, out[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+        assert [follower.read_register(i, Reg.TORQUE_ENABLE) for i in range(9)] == [0] * 9
+
+
+def test_torque_off_not_confirmed_is_red_names_the_servo_and_exits_1(robot, tmp_path):
+    with ServoChain() as leader, ServoChain() as follower:
+        config, _ = _teleop_config(tmp_path, robot, leader, follower)
+        proc, master = _spawn(["teleop", "record", "--config", str(config), "--on-interrupt", "discard"])
+        try:
+            _read_until(master, "IDLE")
+            follower.silence(4)  # a cable comes loose: servo 4 can no longer be told to let go
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGINT)
+            out = _read_until(master, "before touching it.\033[0m")
+            assert proc.wait(timeout=20) == 1, out[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            os.close(master)
+        i = out.find("could not confirm")
+        assert "\033[1;31mDANGER: arm 'follower': could not confirm torque off on servos [4]" in out, repr(
+            out[i - 300 : i]
+        )
+        follower.silence(4, False)
+        on = [follower.read_register(i, Reg.TORQUE_ENABLE) for i in range(9)]
+        assert on == [0, 0, 0, 0, 1, 0, 0, 0, 0]  # the emulator agrees: only servo 4 still holds torque

@@ -177,7 +177,6 @@ class DynamixelArm:
                 f"({'; '.join(f'servos {v}: {k}' for k, v in why.items())}). "
                 "SWITCH THE ARM'S POWER OFF before touching it."
             )
-            logger.error(text)
             raise TorqueOffError(text, servo_ids=tuple(ids))
         interrupts.deliver_pending()
 
