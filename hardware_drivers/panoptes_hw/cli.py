@@ -5,6 +5,7 @@ here; the drivers and sessions below only see event queues and status records.""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import queue
@@ -177,8 +178,10 @@ def cmd_teleop_calibrate(args) -> int:
         print(f"give --output, or set {args.arm}.calibration in {args.config}", file=sys.stderr)
         return 2
     _sigterm_as_interrupt()
+    # Connect without the calibration file: it is what this command makes (a first run has none).
+    connect_cfg = dataclasses.replace(arm_cfg, calibration=None)
     try:
-        with DynamixelArm(arm_cfg, robot) as arm:  # torque stays off: move the arm by hand
+        with DynamixelArm(connect_cfg, robot) as arm:  # torque stays off: move the arm by hand
             _warn_latency(arm)
             input(
                 f"[1/2] Put the {args.arm} arm in its home pose: every joint straight, the snake pointing up. Enter: "

@@ -16,7 +16,7 @@ import yaml
 
 from panoptes.data.writer import read_manifest
 from panoptes_hw.cli import register_commands
-from panoptes_hw.dynamixel import Reg, identity_calibration
+from panoptes_hw.dynamixel import ArmCalibration, Reg, identity_calibration
 from panoptes_hw.emulator import ServoChain
 
 
@@ -142,3 +142,37 @@ def test_torque_off_not_confirmed_is_red_names_the_servo_and_exits_1(robot, tmp_
         follower.silence(4, False)
         on = [follower.read_register(i, Reg.TORQUE_ENABLE) for i in range(9)]
         assert on == [0, 0, 0, 0, 1, 0, 0, 0, 0]  # the emulator agrees: only servo 4 still holds torque
+
+
+SHIPPED = Path(__file__).parents[2] / "hardware_drivers" / "configs" / "robopanoptes.yaml"
+
+
+def test_first_calibration_with_the_shipped_config(robot, tmp_path):
+    """README, first run: `panoptes teleop calibrate --config CONFIG --arm leader`, with the shipped
+    config (copied, so the file lands beside the copy) and no calibration file yet."""
+    config = tmp_path / "robopanoptes.yaml"
+    config.write_text(SHIPPED.read_text())
+    offsets = [37 * k - 150 for k in range(9)]
+    signs = [1, -1, 1, 1, -1, -1, 1, -1, 1]
+    with ServoChain() as leader:
+        leader.set_hand_positions([2048 + o for o in offsets])
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "panoptes.cli.main", "teleop", "calibrate", "--config", str(config),
+             "--set", f"leader.port={leader.port}", "--arm", "leader"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        out = _read_until(proc.stdout.fileno(), "[1/2]")
+        proc.stdin.write(b"\n")
+        proc.stdin.flush()
+        out += _read_until(proc.stdout.fileno(), "[2/2]")
+        leader.set_hand_positions([2048 + o + s * 512 for o, s in zip(offsets, signs)])  # about 45 deg each
+        proc.stdin.write(b"\n")
+        proc.stdin.flush()
+        rest, _ = proc.communicate(timeout=30)
+        out += rest.decode()
+        assert proc.returncode == 0, out[-3000:]
+    written = tmp_path / "calibration" / "leader.json"
+    assert f"wrote {written}" in out
+    cal = ArmCalibration.load(written)
+    assert [j.offset_ticks for j in cal.joints] == offsets
+    assert [j.sign for j in cal.joints] == signs
