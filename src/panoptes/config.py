@@ -192,10 +192,16 @@ class TrainConfig:
     log_every_n_steps: int = 10
     gradient_clip: float | None = None
     progress_bar: bool = True
+    # a resume point (checkpoints/resume.ckpt) every this many steps, besides each epoch's end; null: epochs only
+    checkpoint_every_n_steps: int | None = 100
 
     def __post_init__(self) -> None:
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ValueError(f"train.max_minutes must be > 0 or null, got {self.max_minutes}")
+        if self.checkpoint_every_n_steps is not None and self.checkpoint_every_n_steps < 1:
+            raise ValueError(
+                f"train.checkpoint_every_n_steps must be >= 1 or null, got {self.checkpoint_every_n_steps}"
+            )
 
 
 @dataclass(kw_only=True)

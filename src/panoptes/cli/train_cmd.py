@@ -8,7 +8,16 @@ import json
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an experiment: panoptes train --experiment FILE [key=value ...]")
-    p.add_argument("--experiment", required=True, help="experiments/<task>/<variant>.yaml")
+    p.add_argument(
+        "--experiment", default=None, help="experiments/<task>/<variant>.yaml (not needed with --resume RUN_DIR)"
+    )
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN_DIR|last",
+        help="continue a stopped run from its newest checkpoint, in the same folder and MLflow run; "
+        "'last': the newest run of --experiment",
+    )
     p.add_argument(
         "--profile",
         action="append",
@@ -19,19 +28,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("describe", help="the model an experiment builds: parameters, memory tokens, action shape")
-    d.add_argument("--experiment", required=True)
-    d.add_argument("--profile", action="append", default=[])
-    d.add_argument("overrides", nargs="*")
-    d.add_argument("--json", action="store_true")
+    d.add_argument("--experiment", required=True, help="experiments/<task>/<variant>.yaml")
+    d.add_argument("--profile", action="append", default=[], help="a compute profile merged after base.yaml")
+    d.add_argument("overrides", nargs="*", help="config overrides such as policy.n_layers=2")
+    d.add_argument("--json", action="store_true", help="machine-readable output")
     d.set_defaults(func=run_describe)
 
 
-def run_train(args: argparse.Namespace) -> int:
+def resolve_resume(args: argparse.Namespace):
+    """-> (config, run folder or None) for ``panoptes train`` with or without ``--resume``."""
+    from pathlib import Path
+
     from panoptes.config import load_experiment
+    from panoptes.errors import ConfigError
+    from panoptes.training.resume import check_run_dir, latest_run
+
+    if args.resume is None:
+        if args.experiment is None:
+            raise ConfigError("panoptes train needs --experiment FILE (or --resume RUN_DIR to continue a run)")
+        return load_experiment(args.experiment, args.overrides, profiles=args.profile), None
+    if args.resume == "last":
+        if args.experiment is None:
+            raise ConfigError("--resume last needs --experiment FILE: the newest run of which experiment?")
+        cfg = load_experiment(args.experiment, args.overrides, profiles=args.profile)
+        run_dir = latest_run(Path(cfg.output_dir) / cfg.name)
+    else:
+        run_dir = Path(args.resume)
+    run_dir = check_run_dir(run_dir)
+    # the run's own resolved config; overrides given now (a longer train.max_steps, say) apply on top
+    return load_experiment(run_dir / "config.yaml", args.overrides), run_dir
+
+
+def run_train(args: argparse.Namespace) -> int:
     from panoptes.training.fit import train
 
-    cfg = load_experiment(args.experiment, args.overrides, profiles=args.profile)
-    result = train(cfg)
+    cfg, run_dir = resolve_resume(args)
+    if run_dir is not None:
+        print(f"resuming {run_dir}")
+    result = train(cfg, resume=run_dir)
     print(f"checkpoint: {result.checkpoint}")
     print(f"run dir:    {result.run_dir}")
     if result.mlflow_run_id:

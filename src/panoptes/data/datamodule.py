@@ -85,6 +85,7 @@ class DemoDataModule(pl.LightningDataModule):
         self.feature_cache: FeatureCache | None = None
         self._sources: dict[str, list[EpisodeSource]] = {}
         self._loaders: dict[str, WindowLoader] = {}
+        self.resume_train_at: dict[str, int] | None = None  # the loader position of a resumed run
 
     # ---- Lightning hooks ---------------------------------------------------------------------------
 
@@ -232,8 +233,14 @@ class DemoDataModule(pl.LightningDataModule):
             )
         trainer = self.trainer
         epoch_fn = (lambda: trainer.current_epoch) if trainer is not None else None
+        # the batches of this epoch already trained on, read when a checkpoint is saved (resume mid-epoch)
+        done_fn = (lambda: trainer.fit_loop.epoch_loop.batch_progress.current.processed) if train and trainer else None
         loader = WindowLoader(
-            dataset, num_workers=d.num_workers, pin_memory=torch.cuda.is_available(), epoch_fn=epoch_fn, name=split
-        )
+            dataset, num_workers=d.num_workers, pin_memory=torch.cuda.is_available(), epoch_fn=epoch_fn, name=split,
+            batches_done_fn=done_fn,
+        )  # fmt: skip
+        if train and self.resume_train_at:  # set by the resume callback before Lightning builds the loader
+            loader.load_state_dict(self.resume_train_at)
+            self.resume_train_at = None
         self._loaders[split] = loader
         return loader

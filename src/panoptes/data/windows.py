@@ -540,11 +540,14 @@ class WindowLoader(DataLoader):
         pin_memory: bool = False,
         epoch_fn: Callable[[], int] | None = None,
         name: str = "train",
+        batches_done_fn: Callable[[], int] | None = None,
     ) -> None:
         super().__init__(
             dataset, batch_size=None, num_workers=num_workers, pin_memory=pin_memory, persistent_workers=False
         )
         self._epoch_fn = epoch_fn
+        self._batches_done_fn = batches_done_fn
+        self._resume_at: tuple[int, int] | None = None  # (epoch, batches already trained on)
         self._next_epoch: int | None = None
         self._iterations = 0
         self.name = name
@@ -563,15 +566,31 @@ class WindowLoader(DataLoader):
             epoch = self._iterations
         self._next_epoch, self._iterations, self.last_epoch = None, epoch + 1, epoch
         self.dataset.set_epoch(epoch)
-        return self._batches(super().__iter__(), epoch)
+        skip = self._resume_at[1] if self._resume_at and self._resume_at[0] == epoch else 0
+        self._resume_at = None
+        return self._batches(super().__iter__(), epoch, skip)
 
-    def _batches(self, it: Iterator[dict[str, Any]], epoch: int) -> Iterator[dict[str, Any]]:
+    # Resuming mid-epoch: Lightning saves and restores loaders that have these two methods. The epoch
+    # plan depends only on (seed, epoch), so a resumed epoch replays it and drops the batches already
+    # trained on (decoded, not used: the plan's shuffle buffer needs them to stay the same).
+    def state_dict(self) -> dict[str, int]:
+        if self._batches_done_fn is None or self.last_epoch is None:
+            return {}
+        return {"epoch": self.last_epoch, "batches_done": int(self._batches_done_fn())}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        if state:
+            self._resume_at = (int(state["epoch"]), int(state["batches_done"]))
+
+    def _batches(self, it: Iterator[dict[str, Any]], epoch: int, skip: int = 0) -> Iterator[dict[str, Any]]:
         per_slot: dict[Any, dict[str, Any]] = {}
         try:
-            for batch in it:
+            for i, batch in enumerate(it):
                 s = batch.pop("_stats", None)
                 if s is not None:
                     per_slot[tuple(s.pop("slot"))] = s
+                if i < skip:
+                    continue
                 yield batch
         finally:
             self.stats = LoaderStats.total(per_slot.values())

@@ -79,7 +79,7 @@ def resolve_run_dir(cfg: ExperimentConfig) -> tuple[Path, bool]:
     return run_dir, True
 
 
-def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | None = None):
+def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | None = None, run_id: str | None = None):
     from lightning.pytorch.loggers import MLFlowLogger
 
     t = cfg.tracking
@@ -100,6 +100,7 @@ def mlflow_logger(cfg: ExperimentConfig, run_dir: Path, tags: dict[str, str] | N
         },
         log_model=False,
         artifact_location=artifact_location(t.uri),
+        run_id=run_id,
     )
 
 
@@ -110,16 +111,37 @@ def artifact_location(uri: str) -> str | None:
     return (Path(uri.removeprefix("sqlite:///")).resolve().parent / "mlartifacts").as_uri()
 
 
-def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callbacks: list | None = None) -> TrainResult:
+def _kept(safe_cb) -> list[str]:
+    if safe_cb.last_saved is None:
+        return []
+    path, step = safe_cb.last_saved
+    return [f"checkpoint {path} (step {step})"]
+
+
+def train(
+    cfg: ExperimentConfig,
+    *,
+    tags: dict[str, str] | None = None,
+    callbacks: list | None = None,
+    resume: str | Path | None = None,
+) -> TrainResult:
+    """Train ``cfg``; ``resume`` (a run folder) continues that run from its newest checkpoint, into the
+    same folder and MLflow run (see ``training/resume.py``)."""
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 
+    from panoptes import signals
     from panoptes.data.datamodule import DemoDataModule
+    from panoptes.training import resume as resuming
+    from panoptes.training import tracking
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     robot = get_robot(cfg.robot)
+    resume_from = resuming.checkpoints(resuming.check_run_dir(Path(resume)))[0] if resume else None
+    if resume:
+        os.environ[RUN_DIR_ENV] = str(Path(resume).resolve())
     run_dir, owner = resolve_run_dir(cfg)
     if owner:
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
@@ -129,9 +151,15 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     datamodule.setup("fit")
     system.set_stats(datamodule.stats)
 
-    logger = mlflow_logger(cfg, run_dir, tags) if cfg.tracking.enabled else False
+    logger, client, run_id = False, None, None
+    if cfg.tracking.enabled:
+        client = tracking.open_store(cfg.tracking.uri, cfg.tracking.experiment, artifact_location(cfg.tracking.uri))
+        tracking.sweep_stale_runs(client, cfg.tracking.experiment)
+        run_id = resuming.run_record(run_dir).get("mlflow_run_id") if resume else None
+        logger = mlflow_logger(cfg, run_dir, {**(tags or {}), **tracking.owner_tags()}, run_id=run_id)
     ckpt_cb = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1)
-    cbs: list = [ckpt_cb, *(callbacks or [])]
+    safe_cb = resuming.SafePointCheckpoint(run_dir / "checkpoints", cfg.train.checkpoint_every_n_steps)
+    cbs: list = [ckpt_cb, safe_cb, *(callbacks or [])]
     if cfg.ema.enabled:
         cbs.append(PowerEMA(power=cfg.ema.power, max_decay=cfg.ema.max_decay))
     if cfg.train.progress_bar:
@@ -157,16 +185,33 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
         deterministic=False,
     )
     if logger:
-        logger.log_hyperparams(flatten(cfg.to_dict()))
+        if run_id:
+            tracking.reopen_run(client, run_id)  # its params were logged when it started
+        else:
+            logger.log_hyperparams(flatten(cfg.to_dict()))
+        if owner:
+            resuming.write_run_record(run_dir, mlflow_run_id=logger.run_id, tracking_uri=cfg.tracking.uri)
     t0 = time.perf_counter()
     try:
-        trainer.fit(system, datamodule=datamodule)
+        with signals.deferred():
+            trainer.fit(system, datamodule=datamodule, ckpt_path=resume_from)
+    except BaseException as e:
+        stop = signals.pending() or getattr(e, "signum", None)
+        if logger:
+            why = f"{signals.signal_name(stop)}" if stop else f"{type(e).__name__}: {e}"
+            tracking.mark_run(client, logger.run_id, "KILLED" if stop else "FAILED", why)
+        if stop:
+            raise signals.Interrupted(stop, kept=_kept(safe_cb), resume=f"panoptes train --resume {run_dir}") from None
+        raise
     finally:
+        signals.clear()
         if owner and os.environ.get(RUN_DIR_ENV) == str(run_dir.resolve()):
             del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
     seconds = time.perf_counter() - t0
     checkpoint = Path(ckpt_cb.best_model_path or ckpt_cb.last_model_path or run_dir / "checkpoints" / "last.ckpt")
-    if not checkpoint.exists():  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
+    if (
+        not checkpoint.exists()
+    ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
         trainer.save_checkpoint(checkpoint)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0

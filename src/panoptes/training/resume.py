@@ -1,0 +1,156 @@
+"""Continuing a run that stopped: its folder, its last checkpoint, its MLflow run.
+
+A run folder (``<output_dir>/<experiment>/<stamp>-seed<k>``) holds ``config.yaml`` (the resolved
+config), ``run.json`` (the MLflow run it logs to, written when the fit starts) and ``checkpoints/``.
+``SafePointCheckpoint`` writes ``checkpoints/resume.ckpt`` every ``train.checkpoint_every_n_steps``
+optimiser steps, at the last batch of every epoch, and when a SIGINT/SIGTERM asks the run to stop; a
+SIGKILL therefore loses at most that interval. The file holds everything Lightning restores (weights,
+optimiser, LR scheduler, loop counters: global step and epoch), the EMA callback's average and counter,
+the loader's position in the epoch plan, and the RNG states, so a resumed run sees the same batches and
+draws the same noise as one that was never stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Checkpoint
+
+from panoptes import signals
+from panoptes.errors import ConfigError, MissingFileError
+
+RUN_RECORD = "run.json"
+RESUME_CKPT = "resume.ckpt"
+
+
+def run_record(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / RUN_RECORD
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON ({e}); delete it to resume without the MLflow run") from None
+
+
+def write_run_record(run_dir: Path, **record: Any) -> None:
+    from panoptes.data.writer import atomic_write_text
+
+    atomic_write_text(Path(run_dir) / RUN_RECORD, json.dumps(run_record(run_dir) | record, indent=1))
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    """The run's checkpoints, newest first."""
+    files = [p for p in (Path(run_dir) / "checkpoints").glob("*.ckpt") if p.is_file()]
+    return sorted(files, key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+
+def latest_run(experiment_dir: Path) -> Path:
+    """The newest run folder under ``<output_dir>/<experiment>`` that has a checkpoint."""
+    runs = [d for d in Path(experiment_dir).glob("*") if d.is_dir() and checkpoints(d)]
+    if not runs:
+        raise MissingFileError(
+            f"--resume last: no run with a checkpoint under {experiment_dir}",
+            hint="start one with `panoptes train --experiment FILE`, or give the run folder to --resume",
+        )
+    return max(runs, key=lambda d: checkpoints(d)[0].stat().st_mtime_ns)
+
+
+def check_run_dir(run_dir: Path) -> Path:
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").is_file():
+        raise MissingFileError(
+            f"--resume {run_dir}: not a run folder (no config.yaml)",
+            hint="give a folder that `panoptes train` printed as 'run dir', or --resume last",
+        )
+    if not checkpoints(run_dir):
+        raise MissingFileError(
+            f"--resume {run_dir}: the run has no checkpoint yet (it stopped before its first save); "
+            "start it again without --resume"
+        )
+    return run_dir
+
+
+class SafePointCheckpoint(Checkpoint):
+    """Saves ``checkpoints/resume.ckpt`` at safe points (after the optimiser step, the EMA update and
+    the step counters moved) and turns a pending SIGINT/SIGTERM into ``StopRequested`` after saving.
+    A ``Checkpoint`` subclass, so Lightning runs it after the other callbacks (the EMA update first)."""
+
+    def __init__(self, dirpath: Path, every_n_steps: int | None) -> None:
+        self.dirpath = Path(dirpath)
+        self.every_n_steps = every_n_steps
+        self.last_saved: tuple[Path, int] | None = None  # (path, global step)
+        self._rng_to_restore: dict[str, Any] | None = None
+
+    def save(self, trainer) -> Path:
+        path = self.dirpath / RESUME_CKPT
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        trainer.save_checkpoint(tmp)  # every rank calls it; the strategy writes on rank 0
+        if trainer.is_global_zero:
+            os.replace(tmp, path)  # never a half-written resume point
+        self.last_saved = (path, trainer.global_step)
+        return path
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self._rng_to_restore is not None:  # after the loader's iterator drew its base seed
+            set_rng_state(self._rng_to_restore)
+            self._rng_to_restore = None
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        due = self.every_n_steps and step % self.every_n_steps == 0
+        epoch_end = batch_idx + 1 >= trainer.num_training_batches
+        stop = signals.pending()
+        if due or epoch_end or stop:
+            self.save(trainer)
+        if stop:
+            raise signals.StopRequested(stop)
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        stop = signals.pending()
+        if stop and trainer.state.fn == "fit":  # the epoch's last step was saved before validation began
+            raise signals.StopRequested(stop)
+
+    def on_load_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
+        # Lightning restores loader states only when it builds the train loader after the restore; it
+        # built it earlier here (configure_optimizers asks for the epoch length), so hand the loader's
+        # position to the DataModule, which gives it to the loader it builds.
+        states = checkpoint.get("loops", {}).get("fit_loop", {}).get("state_dict", {}).get("combined_loader") or []
+        datamodule = trainer.datamodule
+        if states and datamodule is not None and hasattr(datamodule, "resume_train_at"):
+            datamodule.resume_train_at = states[0]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"rng": rng_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._rng_to_restore = state_dict.get("rng")
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, NumPy and torch RNG states as plain types (checkpoints load with ``weights_only``)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": [kind, keys.tolist(), pos, has_gauss, gauss],
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

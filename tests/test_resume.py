@@ -1,0 +1,169 @@
+"""A run that dies can be continued: SIGKILL mid-epoch, resume, same steps, same EMA, same MLflow run;
+SIGTERM/SIGINT save, say so and exit 143/130; two trainings on a new sqlite store at once."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from panoptes.config import load_experiment
+from panoptes.data.synthetic import write_synthetic_dataset
+from panoptes.robot import get_robot
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+CAMERAS = ["head_tip", "head_front", "head_back", "head_left", "head_right"]
+TINY = [
+    "encoder.name=tiny-cnn",
+    "encoder.weights=random",
+    "observation.variant=neck",
+    "policy.n_layers=1",
+    "policy.d_model=32",
+    "policy.n_heads=2",
+    "policy.d_ff=64",
+    "policy.image_dim=16",
+    "diffusion.inference_steps=2",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "train.max_epochs=100",
+    "train.max_steps=9",
+    "train.progress_bar=false",
+    "train.log_every_n_steps=1",
+    "train.limit_val_batches=1",
+    "train.checkpoint_every_n_steps=3",
+    "optim.warmup_steps=1",
+]
+# A training script run as its own process; STOP_AT/STOP_SIGNAL make it signal itself after that step.
+SCRIPT = textwrap.dedent(
+    """
+    import os, signal, sys
+    import torch
+    torch.set_num_threads(2)
+    from lightning.pytorch.callbacks import Callback
+    from panoptes.cli.main import run_guarded
+    from panoptes.config import load_experiment
+    from panoptes.training.fit import train
+
+    class SignalSelf(Callback):
+        def on_train_batch_end(self, trainer, *a):
+            if trainer.global_step == int(os.environ["STOP_AT"]):
+                os.kill(os.getpid(), getattr(signal, os.environ["STOP_SIGNAL"]))
+
+    cfg = load_experiment(sys.argv[1], sys.argv[2:])
+    sys.exit(run_guarded(lambda: train(cfg, callbacks=[SignalSelf()]) and 0))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    write_synthetic_dataset(
+        root, get_robot("robopanoptes"), n_episodes=4, steps=12, image_size=32, cameras=CAMERAS, seed=0, val_every=2
+    )
+    return root
+
+
+def overrides(tmp_path, dataset, *extra):
+    return [*TINY, f"data.path={dataset}", f"output_dir={tmp_path / 'runs'}",
+            f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", *extra]  # fmt: skip
+
+
+def run_script(tmp_path, args, stop_at, sig):
+    script = tmp_path / "train_script.py"
+    script.write_text(SCRIPT)
+    env = {**os.environ, "STOP_AT": str(stop_at), "STOP_SIGNAL": sig}
+    return subprocess.run([sys.executable, str(script), str(EXPERIMENTS / "sweep" / "whole_body.yaml"), *args],
+                          env=env, capture_output=True, text=True, timeout=240)  # fmt: skip
+
+
+def ema_state(path):
+    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+
+
+def test_sigkill_mid_epoch_then_resume_matches_an_uninterrupted_run(tmp_path, dataset):
+    from mlflow.tracking import MlflowClient
+
+    from panoptes.training import tracking
+    from panoptes.training.fit import train
+
+    # 4 batches per epoch; resume points every 3 steps and at epoch ends. The kill at step 4 comes
+    # before that step's save, so the run resumes from step 3, mid-epoch 0, and 9 steps cross two epochs.
+    (tmp_path / "a").mkdir()
+    proc = run_script(tmp_path / "a", overrides(tmp_path / "a", dataset), stop_at=4, sig="SIGKILL")
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    (run_dir,) = (tmp_path / "a" / "runs" / "whole_body").iterdir()
+    record = json.loads((run_dir / "run.json").read_text())
+    ckpt = torch.load(run_dir / "checkpoints" / "resume.ckpt", map_location="cpu", weights_only=True)
+    assert ckpt["global_step"] == 3 and ckpt["epoch"] == 0  # saved at step 3, mid-epoch
+    assert ckpt["loops"]["fit_loop"]["state_dict"]["combined_loader"] == [{"epoch": 0, "batches_done": 3}]
+
+    uri = f"sqlite:///{tmp_path / 'a'}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    assert client.get_run(record["mlflow_run_id"]).info.status == "RUNNING"  # what SIGKILL leaves behind
+    assert tracking.sweep_stale_runs(client, "panoptes-sweep") == [record["mlflow_run_id"]]
+    assert client.get_run(record["mlflow_run_id"]).info.status == "KILLED"
+
+    cfg = load_experiment(run_dir / "config.yaml")
+    resumed = train(cfg, resume=run_dir)
+    assert resumed.run_dir == run_dir and resumed.steps == 9
+    assert resumed.mlflow_run_id == record["mlflow_run_id"]  # the same MLflow run
+    run = client.get_run(record["mlflow_run_id"])
+    assert run.info.status == "FINISHED"
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/loss_step")]
+    assert max(steps) >= 7 and len(client.search_runs([run.info.experiment_id])) == 1
+
+    # The same 9 steps without a kill: the same EMA weights and optimiser state.
+    straight = train(load_experiment(EXPERIMENTS / "sweep" / "whole_body.yaml", overrides(tmp_path / "b", dataset)))
+    assert straight.steps == 9
+    a, b = ema_state(resumed.checkpoint), ema_state(straight.checkpoint)
+    assert a.keys() == b.keys()
+    worst = max((a[k].float() - b[k].float()).abs().max().item() for k in a if a[k].is_floating_point())
+    moved = max(
+        (a[k].float() - ckpt["state_dict"][k].float()).abs().max().item() for k in a if a[k].is_floating_point()
+    )
+    assert worst < 1e-5 < moved, (worst, moved)  # equal, and the resumed steps did change the weights
+
+
+@pytest.mark.parametrize("sig,code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_signal_saves_says_how_to_continue_and_exits_nonzero(tmp_path, dataset, sig, code):
+    from mlflow.tracking import MlflowClient
+
+    proc = run_script(tmp_path, overrides(tmp_path, dataset, "train.checkpoint_every_n_steps=100"), 3, sig)
+    assert proc.returncode == code, proc.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs" / "whole_body").iterdir()
+    assert f"stopped by {sig}" in proc.stderr
+    assert f"kept: checkpoint {run_dir / 'checkpoints' / 'resume.ckpt'} (step 3)" in proc.stderr
+    assert f"continue with: panoptes train --resume {run_dir}" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    record = json.loads((run_dir / "run.json").read_text())
+    run = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db").get_run(record["mlflow_run_id"])
+    assert run.info.status == "KILLED" and run.data.tags["panoptes.stop_reason"] == sig
+    ckpt = torch.load(run_dir / "checkpoints" / "resume.ckpt", map_location="cpu", weights_only=True)
+    assert ckpt["global_step"] == 3
+
+
+def test_two_processes_open_a_new_sqlite_store_at_once(tmp_path):
+    code = textwrap.dedent(
+        """
+        import sys
+        from panoptes.training.tracking import open_store
+        client = open_store(sys.argv[1], "race")
+        exp = client.get_experiment_by_name("race")
+        run = client.create_run(exp.experiment_id)
+        client.set_terminated(run.info.run_id)
+        """
+    )
+    uri = f"sqlite:///{tmp_path}/new/mlflow.db"
+    procs = [subprocess.Popen([sys.executable, "-c", code, uri], stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    errors = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], errors
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    assert len(client.search_runs([client.get_experiment_by_name("race").experiment_id])) == 3
