@@ -20,6 +20,8 @@ from typing import Any
 
 import yaml
 
+from panoptes.errors import ConfigError, MissingFileError
+
 
 class BlinkMode(StrEnum):
     MASK = "mask"  # attention key-padding mask: the runtime's input for a failed camera
@@ -33,7 +35,7 @@ class SchedulerKind(StrEnum):
 
 def _choice(value: Any, allowed: list[str], what: str) -> None:
     if value not in allowed:
-        raise ValueError(f"{what} must be one of {allowed}, got {value!r}")
+        raise ConfigError(f"{what} must be one of {allowed}, got {value!r}")
 
 
 @dataclass(kw_only=True)
@@ -45,7 +47,7 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         if self.input_size is not None and self.input_size < 1:
-            raise ValueError(f"encoder.input_size must be a positive integer or null, got {self.input_size}")
+            raise ConfigError(f"encoder.input_size must be a positive integer or null, got {self.input_size}")
 
 
 @dataclass(kw_only=True)
@@ -65,9 +67,9 @@ class JitterConfig:
     def __post_init__(self) -> None:
         for k in ("brightness", "contrast", "saturation"):
             if getattr(self, k) < 0:
-                raise ValueError(f"jitter.{k} must be >= 0, got {getattr(self, k)}")
+                raise ConfigError(f"jitter.{k} must be >= 0, got {getattr(self, k)}")
         if not 0 <= self.hue <= 0.5:
-            raise ValueError(f"jitter.hue must be in [0, 0.5], got {self.hue}")
+            raise ConfigError(f"jitter.hue must be in [0, 0.5], got {self.hue}")
 
 
 @dataclass(kw_only=True)
@@ -89,13 +91,13 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if not (1 <= self.T_a <= self.T_p):
-            raise ValueError(f"policy.T_a must be in [1, T_p={self.T_p}], got {self.T_a}")
+            raise ConfigError(f"policy.T_a must be in [1, T_p={self.T_p}], got {self.T_a}")
         if self.T_o < 1:
-            raise ValueError(f"policy.T_o must be >= 1, got {self.T_o}")
+            raise ConfigError(f"policy.T_o must be >= 1, got {self.T_o}")
         if self.d_model % self.n_heads:
-            raise ValueError(f"policy.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+            raise ConfigError(f"policy.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if not 0 < self.image_dim < self.d_model:
-            raise ValueError(f"policy.image_dim must be in (0, d_model={self.d_model}), got {self.image_dim}")
+            raise ConfigError(f"policy.image_dim must be in (0, d_model={self.d_model}), got {self.image_dim}")
 
 
 @dataclass(kw_only=True)
@@ -113,7 +115,7 @@ class DiffusionConfig:
         _choice(self.beta_schedule, ["linear", "scaled_linear", "squaredcos_cap_v2"], "diffusion.beta_schedule")
         _choice(self.prediction_type, ["epsilon", "sample", "v_prediction"], "diffusion.prediction_type")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(
+            raise ConfigError(
                 f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
             )
 
@@ -126,7 +128,7 @@ class BlinkConfig:
     def __post_init__(self) -> None:
         self.mode = BlinkMode(self.mode)
         if not 0 <= self.p < 1:
-            raise ValueError(f"blink.p must be in [0, 1), got {self.p}")
+            raise ConfigError(f"blink.p must be in [0, 1), got {self.p}")
 
 
 @dataclass(kw_only=True)
@@ -165,14 +167,14 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
-            raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
+            raise ConfigError(f"data.batch_size must be >= 1, got {self.batch_size}")
         for k in ("num_workers", "shuffle_buffer", "feature_jitter_variants"):
             if getattr(self, k) < 0:
-                raise ValueError(f"data.{k} must be >= 0, got {getattr(self, k)}")
+                raise ConfigError(f"data.{k} must be >= 0, got {getattr(self, k)}")
         if self.decode_batch < 1:
-            raise ValueError(f"data.decode_batch must be >= 1, got {self.decode_batch}")
+            raise ConfigError(f"data.decode_batch must be >= 1, got {self.decode_batch}")
         if self.pad_after is not None and self.pad_after < 0:
-            raise ValueError(f"data.pad_after must be >= 0 or null, got {self.pad_after}")
+            raise ConfigError(f"data.pad_after must be >= 0 or null, got {self.pad_after}")
         _choice(self.feature_precision, ["fp32", "bf16"], "data.feature_precision")
 
 
@@ -197,9 +199,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.max_minutes is not None and not self.max_minutes > 0:
-            raise ValueError(f"train.max_minutes must be > 0 or null, got {self.max_minutes}")
+            raise ConfigError(f"train.max_minutes must be > 0 or null, got {self.max_minutes}")
         if self.checkpoint_every_n_steps is not None and self.checkpoint_every_n_steps < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"train.checkpoint_every_n_steps must be >= 1 or null, got {self.checkpoint_every_n_steps}"
             )
 
@@ -251,12 +253,12 @@ def to_plain(obj: Any) -> Any:
 def from_plain(cls: type, data: Any, where: str = "") -> Any:
     """Build dataclass ``cls`` from nested dicts; unknown keys raise with the valid ones listed."""
     if not isinstance(data, dict):
-        raise ValueError(f"{where or cls.__name__} must be a mapping, got {data!r}")
+        raise ConfigError(f"{where or cls.__name__} must be a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ValueError(f"unknown key(s) {unknown} in {where or 'the experiment'}; valid keys: {sorted(fields)}")
+        raise ConfigError(f"unknown key(s) {unknown} in {where or 'the experiment'}; valid keys: {sorted(fields)}")
     kwargs = {}
     for name, value in data.items():
         hint = hints[name]
@@ -268,7 +270,7 @@ def from_plain(cls: type, data: Any, where: str = "") -> Any:
     try:
         return cls(**kwargs)
     except TypeError as e:
-        raise ValueError(f"{where or 'experiment'}: {e}") from None
+        raise ConfigError(f"{where or 'experiment'}: {e}") from None
 
 
 def _coerce(hint: Any, value: Any, where: str) -> Any:
@@ -285,29 +287,29 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
                 return _coerce(a, value, where)
             except ValueError as e:
                 errors.append(str(e))
-        raise ValueError(f"{where}: {value!r} fits none of {hint}")
+        raise ConfigError(f"{where}: {value!r} fits none of {hint}")
     if isinstance(hint, type) and issubclass(hint, Enum):
         try:
             return hint(value)
         except ValueError:
-            raise ValueError(f"{where} must be one of {[m.value for m in hint]}, got {value!r}") from None
+            raise ConfigError(f"{where} must be one of {[m.value for m in hint]}, got {value!r}") from None
     if origin is tuple:
         return tuple(value)
     if hint is bool:
         if not isinstance(value, bool):
-            raise ValueError(f"{where} must be true or false, got {value!r}")
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where} must be an integer, got {value!r}")
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{where} must be a number, got {value!r}")
+            raise ConfigError(f"{where} must be a number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
-            raise ValueError(f"{where} must be a string, got {value!r}")
+            raise ConfigError(f"{where} must be a string, got {value!r}")
         return value
     return value
 
@@ -325,6 +327,32 @@ def deep_merge(base: dict, delta: dict) -> dict:
     return out
 
 
+def read_yaml_file(path: Path, what: str) -> Any:
+    """``yaml.safe_load`` of a file; a syntax error names the file and line, and a file with no
+    content (empty, or comments only) is refused: it would silently mean "all the defaults"."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
+        context = ""
+        if e.context and e.context_mark and e.problem_mark and e.context_mark.line != e.problem_mark.line:
+            context = f" ({e.context} at line {e.context_mark.line + 1}, column {e.context_mark.column + 1})"
+        raise ConfigError(
+            f"{where}: YAML syntax error: {e.problem or e.context}{context}", hint=f"fix {path.name} near that line"
+        ) from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not readable as YAML ({e})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file; give a YAML {what}") from None
+    if data is None:
+        raise ConfigError(
+            f"{what} {path} is empty (or holds only comments)",
+            hint="an experiment file holds at least `inherit: ../base.yaml` and the keys it changes",
+        )
+    return data
+
+
 def read_layers(path: str | Path, _seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict]]:
     """The inheritance chain of an experiment file as ``(file, delta)`` layers in merge order.
 
@@ -334,12 +362,14 @@ def read_layers(path: str | Path, _seen: tuple[Path, ...] = ()) -> list[tuple[Pa
     """
     path = Path(path).resolve()
     if not path.exists():
-        raise FileNotFoundError(f"experiment file {path} does not exist")
+        raise MissingFileError(
+            f"experiment file {path} does not exist", hint="the experiments are under experiments/<task>/<variant>.yaml"
+        )
     if path in _seen:
-        raise ValueError(f"experiment inheritance loops: {' -> '.join(map(str, (*_seen, path)))}")
-    data = yaml.safe_load(path.read_text()) or {}
+        raise ConfigError(f"experiment inheritance loops: {' -> '.join(map(str, (*_seen, path)))}")
+    data = read_yaml_file(path, "experiment file")
     if not isinstance(data, dict):
-        raise ValueError(f"{path} must hold a mapping at the top level")
+        raise ConfigError(f"{path} must hold a mapping at the top level")
     parents = data.pop("inherit", [])
     parents = [parents] if isinstance(parents, str) else parents
     profiles = data.pop("profile", [])
@@ -371,15 +401,18 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     data = copy.deepcopy(data)
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} must look like key.sub=value")
+            raise ConfigError(f"override {item!r} must look like key.sub=value")
         key, raw = item.split("=", 1)
         node = data
         parts = key.strip().split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise ValueError(f"override {item!r}: {p!r} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+                raise ConfigError(f"override {item!r}: {p!r} is not a section")
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({e})") from None
     return data
 
 

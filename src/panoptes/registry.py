@@ -13,13 +13,18 @@ from collections.abc import Callable, Iterator
 from importlib import metadata
 from typing import Generic, TypeVar
 
+from panoptes.errors import UserError
+
 T = TypeVar("T")
 
 ENTRY_POINT_PREFIX = "panoptes."
 
 
-class RegistryError(KeyError):
+class RegistryError(UserError, KeyError):
     """A name that is unknown, or registered twice."""
+
+    def __init__(self, message: str) -> None:
+        UserError.__init__(self, message)
 
     def __str__(self) -> str:  # KeyError quotes its message; we want it readable
         return str(self.args[0])

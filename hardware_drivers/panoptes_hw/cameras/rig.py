@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from panoptes.errors import UserError
 from panoptes.runtime.interfaces import Frame
 from panoptes_hw.cameras.capture import EXIT_OPEN_FAILED, CaptureSpec, CaptureStatus, capture_main
 from panoptes_hw.cameras.config import CameraRigConfig, CameraSourceKind, StartMethod
@@ -40,11 +41,11 @@ class FrameProblem(StrEnum):
     TORN = "frame kept changing during the copy"
 
 
-class CameraDeviceMissing(FileNotFoundError):
+class CameraDeviceMissing(UserError, FileNotFoundError):
     """A configured camera device does not exist."""
 
 
-class CameraStartError(RuntimeError):
+class CameraStartError(UserError, RuntimeError):
     """A camera did not deliver its first frame."""
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from panoptes.errors import UserError
 from panoptes_hw.dynamixel.control_table import HardwareError
 
 _FAULT_WORDS = {
@@ -16,8 +17,9 @@ _FAULT_WORDS = {
 }
 
 
-class DynamixelError(RuntimeError):
-    """Base class of every Dynamixel driver error."""
+class DynamixelError(UserError, RuntimeError):
+    """Base class of every Dynamixel driver error: a hardware fault the user acts on (the CLI prints
+    its message without a traceback)."""
 
 
 class CommunicationError(DynamixelError):

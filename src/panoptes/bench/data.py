@@ -31,10 +31,10 @@ TARGET_FRACTION = 0.8  # issue 5: the loader reaches >= 80 % of the raw decode l
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default=None, help="an existing dataset (default: a generated one)")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10, help="synthetic episodes to write and read")
     p.add_argument("--steps", type=int, default=40, help="steps per generated episode")
     p.add_argument("--image-size", type=int, default=224, help="generated frames' side")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=8, help="windows per batch")
     p.add_argument("--workers", default="0,2", help="DataLoader worker counts to measure, comma-separated")
     p.add_argument("--memory", action="store_true", help="peak RSS for this dataset and one twice its size")
     p.add_argument("--no-isolate", dest="isolate", action="store_false", help="memory probes in this process (tests)")

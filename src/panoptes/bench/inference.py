@@ -42,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="add a variant with these parts torch.compiled: encoder, denoiser or encoder,denoiser",
     )
     p.add_argument("--frame-size", default=None, help="raw frame HxW (default: the encoder's input, e.g. 224x224)")
-    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--batch", type=int, default=1, help="observations per inference call")
     p.add_argument("--memory", action="store_true", help="also peak RSS of each path, each in its own process")
     p.add_argument("--no-isolate", dest="isolate", action="store_false", help="memory probes in this process (tests)")
 

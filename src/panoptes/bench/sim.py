@@ -30,7 +30,7 @@ TARGET_STEP_S = 0.070  # issue 5: one control step rendering 21 cameras at 96x96
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="sweep-easy")
+    p.add_argument("--task", default="sweep-easy", help="simulator task (see `panoptes list`)")
     p.add_argument("--size", type=int, default=96, help="render side (square)")
     p.add_argument("--episodes", type=int, default=2, help="collection and evaluation episodes")
     p.add_argument("--episode-seconds", type=float, default=8.0, help="simulated seconds per episode")

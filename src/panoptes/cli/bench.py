@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from panoptes.errors import ConfigError
+
 PAPER = "experiments/sweep/whole_body.yaml"
 CPU = "experiments/sweep/cpu.yaml"
 
@@ -39,18 +41,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.set_defaults(func=_runner(module))
     a = kinds.add_parser("all", help="the standard set: every bench, paper and cpu configurations, with baselines")
     a.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run, not figures to quote)")
-    a.add_argument("--threads", type=int, default=None)
+    a.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     a.set_defaults(func=run_all)
 
 
 def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
-    p.add_argument("--experiment", default=experiment, help=f"experiment file (default {experiment})")
+    p.add_argument("--experiment", default=experiment, help="experiment file")
     p.add_argument("--baseline", action="store_true", help="also measure the naive path in the same run")
-    p.add_argument("--repeats", type=int, default=repeats, help=f"timed repeats per variant (default {repeats})")
+    p.add_argument("--repeats", type=int, default=repeats, help="timed repeats per variant")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    p.add_argument(
-        "--weights", default="random", help="encoder.weights (default random: speed does not depend on them)"
-    )
+    p.add_argument("--weights", default="random", help="encoder.weights (random: speed does not depend on them)")
     p.add_argument("overrides", nargs="*", help="config overrides such as diffusion.inference_steps=8")
 
 
@@ -59,7 +59,7 @@ def _runner(module: str):
         from panoptes.bench.common import set_threads
 
         if args.repeats < 1:
-            raise SystemExit(f"--repeats must be >= 1, got {args.repeats}")
+            raise ConfigError(f"--repeats must be >= 1, got {args.repeats}")
         set_threads(args.threads)
         importlib.import_module(module).run(args)
         return 0

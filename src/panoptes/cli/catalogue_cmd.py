@@ -14,8 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from panoptes import catalogue
+    from panoptes.sim.scenarios import scenarios
 
     table = {name: reg.names() for name, reg in catalogue.registries().items()}
+    table[scenarios.name] = scenarios.names()  # evaluation scenarios (sim eval --scenario)
     if args.json:
         print(json.dumps(table, indent=1))
     else:

@@ -38,7 +38,6 @@ ENTRY_POINT_GROUP = "panoptes.cli"
 DEBUG_ENV = "PANOPTES_DEBUG"
 USER_ERROR_EXIT = 2
 BUG_EXIT = 1
-ISSUES = "https://github.com/robopanoptes/panoptes/issues"
 
 
 class HelpfulParser(argparse.ArgumentParser):
@@ -121,7 +120,7 @@ def run_guarded(fn: Callable[[], int | None], *, debug: bool = False) -> int:
         traceback.print_exc()
         print(
             f"\nThis is a bug in panoptes {__version__}, not something you did wrong: please report it "
-            f"with the traceback above at {ISSUES}",
+            "with the traceback above and the command you ran",
             file=sys.stderr,
         )
         return BUG_EXIT

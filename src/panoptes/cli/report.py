@@ -7,9 +7,11 @@ import argparse
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("report", help="table and bar chart of evaluation results from MLflow")
-    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
-    p.add_argument("--experiment", default="panoptes-eval")
-    p.add_argument("--out", default="outputs/report")
+    p.add_argument(
+        "--mlflow-uri", default="sqlite:///mlflow.db", help="the MLflow store the evaluations were logged to"
+    )
+    p.add_argument("--experiment", default="panoptes-eval", help="MLflow experiment holding the evaluation runs")
+    p.add_argument("--out", default="outputs/report", help="folder for the Markdown table and the bar chart")
     p.set_defaults(func=_report)
 
 

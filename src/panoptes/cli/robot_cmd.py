@@ -5,11 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 
+from panoptes.errors import ConfigError
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fk", help="camera poses in the base frame for joint angles (model radians)")
-    p.add_argument("--joints", required=True, help="comma-separated joint angles J0,J1,... in model radians")
-    p.add_argument("--robot", default="robopanoptes")
+    p.add_argument(
+        "--joints",
+        required=True,
+        help="comma-separated joint angles J0,J1,... in model radians (negative values are fine: --joints -0.5,0,...)",
+    )
+    p.add_argument("--robot", default="robopanoptes", help="robot name (see `panoptes list`)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
@@ -18,9 +24,9 @@ def parse_joints(text: str, n: int) -> list[float]:
     try:
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise SystemExit(f"--joints must be {n} comma-separated numbers, got {text!r}") from None
+        raise ConfigError(f"--joints must be {n} comma-separated numbers, got {text!r}") from None
     if len(values) != n:
-        raise SystemExit(f"--joints needs {n} values for this robot, got {len(values)}: {text!r}")
+        raise ConfigError(f"--joints needs {n} values for this robot, got {len(values)}: {text!r}")
     return values
 
 
@@ -34,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     q = parse_joints(args.joints, robot.n_joints)
     for j, v in zip(robot.joints, q):
         if not j.lower - 1e-9 <= v <= j.upper + 1e-9:
-            raise SystemExit(f"{j.name}={v} is outside its range [{j.lower:.4f}, {j.upper:.4f}] rad")
+            raise ConfigError(f"{j.name}={v} is outside its range [{j.lower:.4f}, {j.upper:.4f}] rad")
     cameras = [c.name for c in robot.body_cameras]  # policy order
     fk = CameraKinematics(robot, cameras).to(torch.float64)
     m = fk.matrices(torch.tensor(q, dtype=torch.float64))  # (N, 4, 4)

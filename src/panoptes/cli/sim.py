@@ -8,6 +8,9 @@ import sys
 
 import yaml
 
+from panoptes.errors import ConfigError
+from panoptes.signals import exit_code, signal_name
+
 
 def register(subparsers) -> None:
     sim = subparsers.add_parser("sim", help="simulated RoboPanoptes: collect demonstrations, evaluate policies")
@@ -15,7 +18,7 @@ def register(subparsers) -> None:
 
     c = sub.add_parser("collect", help="scripted-expert demonstrations, written as shards")
     c.add_argument("--task", default="sweep", help="task name (see `panoptes.catalogue.tasks`)")
-    c.add_argument("--episodes", type=int, default=10)
+    c.add_argument("--episodes", type=int, default=10, help="episodes to simulate (added to what the folder holds)")
     c.add_argument("--out", required=True, help="dataset folder (appended to when it exists)")
     c.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
     c.add_argument("--size", type=int, default=96, help="render side in pixels (square)")
@@ -24,26 +27,28 @@ def register(subparsers) -> None:
     c.add_argument("--workers", type=int, default=1, help="processes simulating episodes (one per core)")
     c.add_argument("--action-noise", type=float, default=0.0, metavar="RAD",
                    help="perturb the executed targets (DART); the recorded action stays the expert's")  # fmt: skip
-    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=_collect)
 
     e = sub.add_parser("eval", help="closed-loop rollouts of a policy under a scenario")
     e.add_argument(
         "--checkpoint", required=True, help="checkpoint path, or `expert` / `do-nothing` for the reference rows"
     )
-    e.add_argument("--task", default="sweep")
+    e.add_argument("--task", default="sweep", help="task name (see `panoptes list`)")
     e.add_argument("--scenario", default="nominal", help="nominal, camera-dropout, camera-latency, unseen-colours, ...")
-    e.add_argument("--episodes", type=int, default=10)
-    e.add_argument("--seed", type=int, default=100_000)
-    e.add_argument("--size", type=int, default=96)
+    e.add_argument("--episodes", type=int, default=10, help="rollouts")
+    e.add_argument(
+        "--seed", type=int, default=100_000, help="rollout k uses seed + k (held out from collection's seeds)"
+    )
+    e.add_argument("--size", type=int, default=96, help="render side in pixels (square)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="task option")
     e.add_argument("--out", default="outputs/eval", help="folder for result JSON and contact sheets")
-    e.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
-    e.add_argument("--experiment", default="panoptes-eval")
+    e.add_argument("--mlflow-uri", default="sqlite:///mlflow.db", help="MLflow store for the results ('' for none)")
+    e.add_argument("--experiment", default="panoptes-eval", help="MLflow experiment (what `panoptes report` reads)")
     e.add_argument("--variant", default=None, help="row label in reports (default: the checkpoint's experiment name)")
     e.add_argument("--T-a", dest="T_a", type=int, default=None, help="executed actions per chunk")
     e.add_argument("--async", dest="asynchronous", action="store_true", help="inference beside execution")
-    e.add_argument("--no-sheets", action="store_true")
+    e.add_argument("--no-sheets", action="store_true", help="no contact-sheet images")
     e.set_defaults(func=_eval)
 
 
@@ -51,7 +56,7 @@ def parse_sets(items: list[str]) -> dict:
     out = {}
     for item in items:
         if "=" not in item:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE, e.g. n_blocks=8")
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. n_blocks=8")
         k, v = item.split("=", 1)
         out[k.strip()] = yaml.safe_load(v)
     return out
@@ -74,7 +79,16 @@ def _collect(args: argparse.Namespace) -> int:
         f"{what} {s.committed} episode(s), {s.steps} steps, to {args.out}; discarded {s.discarded}; "
         f"expert score {sum(s.scores) / max(len(s.scores), 1):.3f}; {s.episodes_per_minute:.1f} episodes/min"
     )
-    return 130 if s.interrupted else 0
+    if not s.interrupted:
+        return 0
+    done = s.committed + s.discarded
+    print(
+        f"stopped by {signal_name(s.signum)}; the committed episodes are kept. Collect the rest with: "
+        f"panoptes sim collect --out {args.out} --task {args.task} --seed {args.seed + done} "
+        f"--episodes {args.episodes - done} (and the same options)",
+        file=sys.stderr,
+    )
+    return exit_code(s.signum)
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -35,6 +35,7 @@ from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunk
 from panoptes.data.statistics import check_robot, compute_statistics
 from panoptes.data.windows import ImageWindows, LoaderStats, PlannedWindows, WindowLoader, WindowSpec
 from panoptes.data.writer import read_manifest
+from panoptes.errors import DataError
 from panoptes.observations import get_variant
 from panoptes.robot.description import RobotDescription
 
@@ -53,7 +54,7 @@ def check_cameras(manifest: dict[str, Any], cameras: list[str], variant: str, ro
         fits = [
             n for n in catalogue.observations.names() if set(catalogue.observations.get(n).cameras) <= set(recorded)
         ]
-        raise ValueError(
+        raise DataError(
             f"observation variant {variant!r} needs camera(s) {missing}, which {root / 'manifest.json'} did not record "
             f"(recorded: {recorded}). Record them, or choose a variant whose cameras were recorded: {fits or 'none'}"
         )
@@ -153,9 +154,7 @@ class DemoDataModule(pl.LightningDataModule):
             ):
                 if chunk.images[0] is not None:
                     return tuple(int(x) for x in chunk.images[0].shape[1:3])
-        raise ValueError(
-            f"{self.root}: no decodable step in the first steps of any episode; run validate_dataset on it"
-        )
+        raise DataError(f"{self.root}: no decodable step in the first steps of any episode; run validate_dataset on it")
 
     def _build_cache(self) -> FeatureCache:
         d = self.cfg.data
@@ -202,7 +201,7 @@ class DemoDataModule(pl.LightningDataModule):
     def _loader(self, split: str) -> WindowLoader:
         self._need_setup()
         if not self._sources[split]:
-            raise ValueError(f"{self.root} has no {split} episodes (splits: {self.manifest['splits']})")
+            raise DataError(f"{self.root} has no {split} episodes (splits: {self.manifest['splits']})")
         d, train = self.cfg.data, split == "train"
         rank, world_size = self._rank_world()
         common = dict(

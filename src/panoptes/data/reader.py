@@ -29,6 +29,7 @@ import numpy as np
 
 from panoptes.data.schema import META_FIELD, image_field, sample_key
 from panoptes.data.writer import MANIFEST, build_manifest, read_manifest
+from panoptes.errors import UserError
 from panoptes.robot.description import RobotDescription
 
 _FIX = (
@@ -45,14 +46,14 @@ def _cv2():
     return cv2
 
 
-class CorruptDataError(RuntimeError):
+class CorruptDataError(UserError, RuntimeError):
     """A shard or sample that cannot be read. ``path`` is the shard, ``key`` the sample key (or the
     last good key before a truncation, or None)."""
 
     def __init__(self, path: Path, key: str | None, reason: str) -> None:
         self.path, self.key, self.reason = Path(path), key, reason
         sidecar = self.path.with_suffix(".json").name
-        super().__init__(f"{self.path}: {self.where}: {reason}; " + _FIX.format(sidecar=sidecar))
+        UserError.__init__(self, f"{self.path}: {self.where}: {reason}; " + _FIX.format(sidecar=sidecar))
 
     @property
     def where(self) -> str:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from panoptes.data.writer import read_manifest
+from panoptes.errors import DataError
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import POSE_DIM, CameraKinematics
 
@@ -27,7 +28,7 @@ from panoptes.robot.kinematics import POSE_DIM, CameraKinematics
 def check_robot(manifest: dict[str, Any], robot: RobotDescription, root: str | os.PathLike) -> None:
     """The dataset must have been recorded with this robot description."""
     if manifest.get("description_id") != robot.description_id:
-        raise ValueError(
+        raise DataError(
             f"dataset {root} was recorded for robot description {manifest.get('description_id')!r}, but the "
             f"experiment's robot {robot.name!r} is {robot.description_id!r}: the geometry differs, so camera poses "
             "would be wrong. Re-record the data, or use the robot description it was recorded with"
@@ -43,7 +44,7 @@ def compute_statistics(
     check_robot(manifest, robot, root)
     train = [e for e in manifest["episodes"] if e["split"] == "train"]
     if not train:
-        raise ValueError(
+        raise DataError(
             f"{root / 'manifest.json'} has no train episodes (splits: "
             f"{ {k: len(v) for k, v in manifest['splits'].items()} }); record more episodes"
         )
@@ -70,7 +71,7 @@ def sidecar_joints(root: Path, entry: dict[str, Any], n_joints: int) -> np.ndarr
     try:
         q = np.asarray(json.loads(path.read_text())["joints"], dtype=np.float64)
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path}: cannot read the episode's joints ({e}); run validate_dataset({str(root)!r})") from e
+        raise DataError(f"{path}: cannot read the episode's joints ({e}); run validate_dataset({str(root)!r})") from e
     if q.shape != (entry["length"], n_joints):
-        raise ValueError(f"{path}: joints have shape {q.shape}, the manifest says ({entry['length']}, {n_joints})")
+        raise DataError(f"{path}: joints have shape {q.shape}, the manifest says ({entry['length']}, {n_joints})")
     return q

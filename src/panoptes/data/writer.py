@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
+from panoptes.errors import DataError, MissingFileError
 from panoptes.robot.description import RobotDescription
 
 MANIFEST = "manifest.json"
@@ -282,16 +283,55 @@ def build_manifest(header: dict[str, Any], entries: list[EpisodeEntry]) -> dict[
     }
 
 
+class DatasetMissingError(MissingFileError):
+    pass
+
+
+def read_json_file(path: Path, what: str) -> Any:
+    """A JSON file of the dataset; unreadable or invalid JSON raises ``DataError`` naming the file."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(f"{path}: cannot read the {what} ({e})") from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: the {what} is not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+
+
+def check_finite_numbers(node: Any, path: Path, where: str) -> None:
+    """NaN or infinity anywhere in the manifest's statistics or episode ranges: name the key."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            check_finite_numbers(v, path, f"{where}.{k}" if where else str(k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            check_finite_numbers(v, path, f"{where}[{i}]")
+    elif isinstance(node, float) and not np.isfinite(node):
+        raise DataError(
+            f"{path}: {where} is {node}; the manifest's statistics must be finite numbers",
+            hint=f"delete {path.name}: the next `panoptes sim collect` into the folder rebuilds it from the episodes",
+        )
+
+
 def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
     path = Path(root) / MANIFEST
     if not path.exists():
-        raise FileNotFoundError(
+        raise DatasetMissingError(
             f"no {MANIFEST} in {root}; it is not a panoptes dataset (write one with `panoptes sim collect` "
             "or `panoptes teleop record`)"
         )
-    manifest = json.loads(path.read_text())
+    manifest = read_json_file(path, "dataset manifest")
+    if not isinstance(manifest, dict):
+        raise DataError(f"{path}: the dataset manifest must be a JSON object, got {type(manifest).__name__}")
     if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(
+        raise DataError(
             f"{path}: schema_version {manifest.get('schema_version')!r}, this panoptes reads {SCHEMA_VERSION}"
+        )
+    for key in ("episodes", "splits", "cameras"):
+        if key not in manifest:
+            raise DataError(f"{path}: the dataset manifest has no {key!r} entry")
+    check_finite_numbers(manifest.get("stats", {}), path, "stats")
+    for e in manifest["episodes"]:
+        check_finite_numbers(
+            {k: v for k, v in e.items() if k.endswith(("_min", "_max"))}, path, f"episode {e.get('id')}"
         )
     return manifest

@@ -25,6 +25,7 @@ from torch import nn
 
 from panoptes.catalogue import encoders
 from panoptes.config import EncoderConfig
+from panoptes.errors import ConfigError, MissingFileError
 
 RANDOM_WEIGHTS = "random"
 COLOUR_ORDERS = ("RGB", "BGR")
@@ -195,7 +196,7 @@ def resolve_weights(cfg: EncoderConfig, how: WeightsHelp) -> Path | None:
     if choice == RANDOM_WEIGHTS:
         return None
     if choice is None:
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"encoder {cfg.name!r} needs pretrained weights, and neither encoder.weights nor ${how.env_var} "
             f"names a file. Expected: {how.expected}. {how.how_to_get} Then set encoder.weights=/path/to/file "
             f"or export {how.env_var}=/path/to/file (encoder.weights=random gives random init, for tests only)."
@@ -207,7 +208,7 @@ def existing_file(path: str | Path, name: str, how: WeightsHelp | None = None) -
     p = Path(path).expanduser().resolve()
     if not p.is_file():
         hint = f" Expected: {how.expected}. {how.how_to_get}" if how else ""
-        raise FileNotFoundError(f"weights file {p} for encoder {name!r} does not exist.{hint}")
+        raise MissingFileError(f"weights file {p} for encoder {name!r} does not exist.{hint}")
     return p
 
 
@@ -217,12 +218,15 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
         from safetensors.torch import load_file
 
         return load_file(str(path))
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not a torch file, pickled code: torch's own errors omit the path
+        raise ConfigError(f"weights file {path} cannot be read as a state dict ({type(e).__name__}: {e})") from None
     for key in ("state_dict", "model"):  # common wrappers around the weights
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
     if not isinstance(state, dict):
-        raise ValueError(f"{path} holds a {type(state).__name__}, not a state dict")
+        raise ConfigError(f"weights file {path} holds a {type(state).__name__}, not a state dict")
     return state
 
 

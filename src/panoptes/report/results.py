@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -28,16 +29,27 @@ class Cell:
 def read_runs(uri: str, experiment: str) -> list[EvalRun]:
     import mlflow
 
+    from panoptes.errors import MissingFileError, UserError
+
+    db = Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
+    if db is not None and not db.is_file():  # MLflow would create an empty store (and its folder) there
+        raise MissingFileError(
+            f"no MLflow store at {uri} ({db} does not exist)",
+            hint="give the store the runs were logged to with --mlflow-uri, e.g. sqlite:///mlflow.db",
+        )
     client = mlflow.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]
-        raise LookupError(f"no MLflow experiment {experiment!r} at {uri}; experiments there: {names}")
+        raise UserError(f"no MLflow experiment {experiment!r} at {uri}; experiments there: {names}")
     runs = []
     page = None
     while True:
         batch = client.search_runs(
-            [exp.experiment_id], filter_string="tags.`panoptes.kind` = 'eval'", max_results=1000, page_token=page,
+            [exp.experiment_id],
+            filter_string="tags.`panoptes.kind` = 'eval'",
+            max_results=1000,
+            page_token=page,
             order_by=["attributes.start_time DESC"],
         )
         for r in batch:

@@ -14,6 +14,7 @@ once its own small errors move the robot there.
 
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +45,9 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         if self.action_noise < 0 or self.noise_tau_s <= 0:
-            raise ValueError(f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}")
+            raise ValueError(
+                f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}"
+            )
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
@@ -56,6 +59,7 @@ class CollectSummary:
     committed: int = 0
     discarded: int = 0
     interrupted: bool = False
+    signum: int | None = None  # the signal that interrupted it (SIGINT for a plain Ctrl-C)
     steps: int = 0
     scores: list[float] = field(default_factory=list)
     seconds: float = 0.0
@@ -174,8 +178,9 @@ def collect(cfg: CollectConfig) -> CollectSummary:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(score=f"{np.mean(summary.scores):.2f}", kept=summary.committed)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         summary.interrupted = True
+        summary.signum = getattr(e, "signum", signal.SIGINT)
     finally:
         summary.seconds = time.perf_counter() - start
         if bar is not None:

@@ -23,6 +23,7 @@ import numpy as np
 from panoptes.runtime.faults import FaultyFrameSource
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
+from panoptes.signals import Interrupted
 from panoptes.sim.env import SimConfig, SimRobot
 from panoptes.sim.scenarios import get_scenario
 
@@ -110,6 +111,15 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
             else:
                 ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet)
             episodes.append(ep)
+    except Interrupted as e:  # keep the finished rollouts, and say how to run the rest
+        if episodes:
+            partial = out / "partial.json"
+            partial.write_text(
+                json.dumps({"episodes": [asdict(ep) for ep in episodes], "config": asdict(cfg)}, indent=1)
+            )
+            e.kept.append(f"{len(episodes)} finished rollout(s) in {partial}")
+        e.resume = f"the same command with --seed {cfg.seed + len(episodes)} --episodes {cfg.episodes - len(episodes)}"
+        raise
     finally:
         env.close()
     scores = np.array([e.score for e in episodes])
@@ -222,7 +232,9 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
     import mlflow
 
     from panoptes.training.fit import artifact_location
+    from panoptes.training.tracking import open_store
 
+    open_store(uri, experiment, artifact_location(uri))  # tables and experiment made once, under a lock
     mlflow.set_tracking_uri(uri)
     if mlflow.get_experiment_by_name(experiment) is None:  # artifacts beside the store, not in the cwd
         mlflow.create_experiment(experiment, artifact_location=artifact_location(uri))

@@ -13,13 +13,14 @@ from pathlib import Path
 import torch
 
 from panoptes.config import ExperimentConfig, experiment_from_dict
+from panoptes.errors import MissingFileError, UserError
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
 from panoptes.training.system import CHECKPOINT_KEY
 
 
-class CheckpointError(ValueError):
-    pass
+class CheckpointError(UserError, ValueError):
+    """A file that is not a panoptes checkpoint, or one that does not fit the robot it should drive."""
 
 
 @dataclass(kw_only=True)
@@ -30,13 +31,42 @@ class LoadedPolicy:
     path: Path
 
 
+ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
+
+
+def not_a_checkpoint(path: Path, why: str) -> CheckpointError:
+    return CheckpointError(
+        f"not a panoptes checkpoint: {path} ({why})",
+        hint="give a .ckpt that `panoptes train` wrote (it prints the path), e.g. runs/<experiment>/<run>/checkpoints/last.ckpt",
+    )
+
+
 def read_checkpoint(path: str | Path) -> dict:
+    """The checkpoint's dict, loaded with ``weights_only=True``. Every way a file can fail to be one
+    (missing, a folder, empty, text or YAML, truncated, another program's pickle) raises one error
+    that names the file and why."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist (train one with `panoptes train`)")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if CHECKPOINT_KEY not in ckpt:
-        raise CheckpointError(f"{path} is not a panoptes checkpoint (no '{CHECKPOINT_KEY}' entry)")
+        raise MissingFileError(f"checkpoint {path} does not exist (train one with `panoptes train`)")
+    if path.is_dir():
+        raise not_a_checkpoint(path, "a folder; checkpoints are the .ckpt files in its checkpoints/ folder")
+    size = path.stat().st_size
+    if size == 0:
+        raise not_a_checkpoint(path, "the file is empty")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != ZIP_MAGIC:
+        kind = "a text file" if all(32 <= b < 127 or b in (9, 10, 13) for b in head) else "not a torch zip archive"
+        raise not_a_checkpoint(path, f"{kind}, {size} bytes")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated archive, or pickled objects that weights_only refuses
+        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "central directory" in why or "failed finding" in why or isinstance(e, (EOFError, OSError)):
+            why = f"truncated or damaged, {size} bytes"
+        raise not_a_checkpoint(path, why[:200]) from None
+    if not isinstance(ckpt, dict) or CHECKPOINT_KEY not in ckpt:
+        raise not_a_checkpoint(path, f"a torch file without the '{CHECKPOINT_KEY}' entry")
     return ckpt
 
 
