@@ -54,6 +54,7 @@ import torch
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest
+from panoptes.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -182,6 +183,10 @@ def build_feature_cache(
     _remove_stale(cfg_dir, set(wanted), cache)
     for name, src in wanted.items():
         final = cfg_dir / name
+        problem = cached_episode_problem(final) if (final / "episode.json").exists() else None
+        if problem is not None:  # a damaged entry (a truncated file, a disk error): build it again
+            log.warning("feature cache entry %s: %s; rebuilding it", final, problem)
+            shutil.rmtree(final)
         if not (final / "episode.json").exists():
             _build_episode(src, final, encoder, settings, jitter, image_hw, cache.stats)
             cache.built.append(src.episode_id)
@@ -200,6 +205,28 @@ def build_feature_cache(
     if cache.built:
         log.info("feature cache %s: built %d episode(s), reused %d", cfg_dir, len(cache.built), len(cache.reused))
     return cache
+
+
+def cached_episode_problem(folder: Path) -> str | None:
+    """What is wrong with a committed cache entry (naming the file), or None when it reads back whole:
+    ``episode.json`` parses, and every array maps with the episode's length as its first axis."""
+    try:
+        info = json.loads((folder / "episode.json").read_text())
+        length = int(info["length"])
+        int(info["n_variants"]), list(info["errors"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"{folder / 'episode.json'} is unreadable ({type(e).__name__}: {e})"
+    arrays = sorted(folder.glob("*.npy"))
+    if not any(p.name == "features.npy" for p in arrays):
+        return f"{folder / 'features.npy'} is missing"
+    for path in arrays:
+        try:
+            shape = np.load(path, mmap_mode="r").shape
+        except (OSError, ValueError) as e:
+            return f"{path} is truncated or damaged ({e})"
+        if not shape or shape[0] != length:
+            return f"{path} has shape {shape}, the episode has {length} steps"
+    return None
 
 
 def _remove_stale(cfg_dir: Path, wanted: set[str], cache: FeatureCache) -> None:
@@ -397,7 +424,14 @@ class FeatureWindows(PlannedWindows):
         if e in self._open:
             self._open.move_to_end(e)
         else:
-            self._open[e] = self.episodes[e].load("features", mmap=True)  # (L, N, V, F) float16
+            try:
+                self._open[e] = self.episodes[e].load("features", mmap=True)  # (L, N, V, F) float16
+            except (OSError, ValueError) as error:
+                path = self.episodes[e].path / "features.npy"
+                raise DataError(
+                    f"{path}: the feature cache file is truncated or damaged ({error})",
+                    hint=f"delete {self.episodes[e].path} and train again: the entry is rebuilt",
+                ) from None
             if len(self._open) > self._OPEN_LIMIT:
                 self._open.popitem(last=False)
         return self._open[e]

@@ -5,13 +5,27 @@ its own webdataset tar shard, streamed to a temporary file and renamed into plac
 episode is committed, so a crash or Ctrl-C never leaves a half episode behind and never touches the
 episodes already written. The manifest is rewritten atomically after every commit; should it be lost
 or lag behind, it is rebuilt from the per-episode sidecar files on the next open.
+
+**One folder, one writer.** A writer holds an exclusive OS lock (``fcntl.flock`` on the folder,
+released by the kernel when the process dies) for as long as it lives; a writer in another process is
+refused with the holder's pid. Writers in the same process share the lock. Only temporary files of
+processes that are gone are swept.
+
+**Recovery on open.** A ``*.json`` that is not a sidecar (notes, a broken file) is reported and left
+alone. A shard whose sidecar is missing gets its sidecar rebuilt from the shard (the manifest's entry
+supplies the producer's notes); a shard that cannot be read either is reported, kept on disk and left
+out of the manifest, and its id is never reused.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import logging
 import os
+import tarfile
 import tempfile
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +34,11 @@ from typing import Any
 import numpy as np
 
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
-from panoptes.errors import DataError, MissingFileError
+from panoptes.errors import BusyError, DataError, MissingFileError
 from panoptes.robot.description import RobotDescription
 
 MANIFEST = "manifest.json"
+log = logging.getLogger(__name__)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -83,7 +98,7 @@ class EpisodeRecorder:
         self.final = writer.root / f"{episode_id}.tar"
         if self.final.exists():
             raise FileExistsError(f"episode {episode_id!r} already exists at {self.final}; choose a new id")
-        fd, tmp = tempfile.mkstemp(dir=writer.root, prefix=f".{episode_id}.", suffix=".tar.tmp")
+        fd, tmp = tempfile.mkstemp(dir=writer.root, prefix=f".{episode_id}.pid{os.getpid()}.", suffix=".tar.tmp")
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
         self._tar = wds.TarWriter(self._file)
@@ -213,10 +228,24 @@ class ShardWriter:
             "task": task,
             "val_every": val_every,
         }
-        for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode
-            stale.unlink()
+        self._lock = FolderLock.acquire(self.root)  # before touching anything in the folder
+        weakref.finalize(self, self._lock.release)
+        for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode, not of a live writer
+            if not _written_by_live_process(stale):
+                stale.unlink(missing_ok=True)
+        self.unreadable: list[str] = []  # shards kept on disk but out of the manifest (see _recover)
         self.entries: list[EpisodeEntry] = self._recover()
         self._write_manifest()
+
+    def close(self) -> None:
+        """Release the folder (also done when the writer is garbage-collected or the process dies)."""
+        self._lock.release()
+
+    def __enter__(self) -> ShardWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     @property
     def n_episodes(self) -> int:
@@ -231,7 +260,7 @@ class ShardWriter:
         return EpisodeRecorder(self, episode_id, on_error=on_error)
 
     def next_episode_id(self) -> str:
-        taken = {e.id for e in self.entries}
+        taken = {e.id for e in self.entries} | {p.stem for p in self.root.glob("*.tar")}  # unreadable ones too
         n = len(self.entries)
         while f"ep{n:06d}" in taken:
             n += 1
@@ -240,22 +269,54 @@ class ShardWriter:
     def _recover(self) -> list[EpisodeEntry]:
         path = self.root / MANIFEST
         entries: dict[str, EpisodeEntry] = {}
+        known: dict[str, dict[str, Any]] = {}  # the old manifest's entries, for rebuilding lost sidecars
         if path.exists():
-            old = json.loads(path.read_text())
+            old = _read_old_manifest(path)
             for key in ("description_id", "cameras"):
-                if old.get(key) != self.header[key]:
-                    raise ValueError(
+                if old is not None and old.get(key) != self.header[key]:
+                    raise DataError(
                         f"{path} was written with {key}={old.get(key)!r}, not {self.header[key]!r}; "
                         "write to a new folder or use the same robot and cameras"
                     )
+            known = {e["id"]: e for e in (old or {}).get("episodes", []) if isinstance(e, dict) and "id" in e}
         # Sidecars are the ground truth: an episode exists when its shard and sidecar both do.
         for sidecar in sorted(self.root.glob("*.json")):
             if sidecar.name == MANIFEST:
                 continue
-            entry = EpisodeEntry(**json.loads(sidecar.read_text())["entry"])
-            if (self.root / entry.shard).exists():
+            entry = _sidecar_entry(sidecar)
+            if entry is not None and (self.root / entry.shard).exists():
                 entries[entry.id] = entry
+        for shard in sorted(self.root.glob("*.tar")):  # shards whose sidecar is gone
+            if shard.stem in entries:
+                continue
+            try:
+                entry = self._rebuild_sidecar(shard, known.get(shard.stem), len(entries))
+            except (tarfile.TarError, OSError, ValueError, KeyError) as e:
+                self.unreadable.append(shard.name)
+                log.warning(
+                    "%s has no sidecar and cannot be read (%s): kept on disk, left out of the manifest", shard, e
+                )
+                continue
+            log.warning("%s had no sidecar %s.json: rebuilt it from the shard", shard, shard.stem)
+            entries[entry.id] = entry
         return sorted(entries.values(), key=lambda e: e.id)
+
+    def _rebuild_sidecar(self, shard: Path, known: dict[str, Any] | None, position: int) -> EpisodeEntry:
+        joints, actions = read_shard_trajectory(shard, self.n_joints)
+        j, a = np.asarray(joints, dtype=np.float64), np.asarray(actions, dtype=np.float64)
+        entry = EpisodeEntry(
+            id=shard.stem,
+            shard=shard.name,
+            length=len(j),
+            split=known["split"] if known else self.split_for(position),
+            joints_min=j.min(0).tolist(),
+            joints_max=j.max(0).tolist(),
+            action_min=a.min(0).tolist(),
+            action_max=a.max(0).tolist(),
+            info={**(known or {}).get("info", {}), "sidecar_rebuilt": True},
+        )
+        atomic_write_text(shard.with_suffix(".json"), json.dumps({"entry": entry.__dict__, "joints": j.tolist()}))
+        return entry
 
     def _committed(self, entry: EpisodeEntry) -> None:
         self.entries.append(entry)
@@ -263,6 +324,106 @@ class ShardWriter:
 
     def _write_manifest(self) -> None:
         atomic_write_text(self.root / MANIFEST, json.dumps(build_manifest(self.header, self.entries), indent=1))
+
+
+class FolderLock:
+    """An exclusive ``flock`` on the dataset folder itself (no file is added to it), shared by the
+    writers of one process; the kernel drops it when the process dies."""
+
+    _held: dict[Path, FolderLock] = {}
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path, self.fd, self.users = path, fd, 0
+
+    @classmethod
+    def acquire(cls, root: Path) -> FolderLock:
+        key = root.resolve()
+        lock = cls._held.get(key)
+        if lock is None:
+            fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = lock_holder(os.fstat(fd).st_ino)
+                os.close(fd)
+                raise BusyError(
+                    f"{root} is being written by another process ({holder}); two writers into one folder lose episodes",
+                    hint="wait for it to finish (or stop it), or write to another folder",
+                ) from None
+            lock = cls._held[key] = cls(key, fd)
+        lock.users += 1
+        return lock
+
+    def release(self) -> None:
+        if self.users == 0:
+            return
+        self.users -= 1
+        if self.users == 0:
+            self._held.pop(self.path, None)
+            os.close(self.fd)  # closing the last descriptor releases the flock
+
+
+def lock_holder(inode: int) -> str:
+    """``pid N`` of the process holding a flock on ``inode``, from ``/proc/locks`` (Linux)."""
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return "pid unknown"
+    for line in lines:
+        parts = line.split()
+        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5].rsplit(":", 1)[-1] == str(inode):
+            return f"pid {parts[4]}"
+    return "pid unknown"
+
+
+def _written_by_live_process(tmp: Path) -> bool:
+    """``.<episode>.pid<N>.<random>.tar.tmp``: is process N alive (this one included)?"""
+    for part in tmp.name.split("."):
+        if part.startswith("pid") and part[3:].isdigit():
+            try:
+                os.kill(int(part[3:]), 0)
+            except ProcessLookupError:
+                return False
+            except PermissionError:
+                return True
+            return True
+    return False  # an older writer's name: the folder lock says nobody writes now
+
+
+def _read_old_manifest(path: Path) -> dict[str, Any] | None:
+    """The manifest being replaced, or None when it is unreadable (it is rebuilt from the sidecars)."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        log.warning("%s is unreadable (%s): rebuilding it from the episode sidecars", path, e)
+        return None
+    return old if isinstance(old, dict) else None
+
+
+def _sidecar_entry(path: Path) -> EpisodeEntry | None:
+    """The entry of an episode sidecar; None (with a warning naming the file) for other JSON files."""
+    try:
+        data = json.loads(path.read_text())
+        return EpisodeEntry(**data["entry"])
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        log.warning("%s is not an episode sidecar (%s: %s): ignored", path, type(e).__name__, e)
+        return None
+
+
+def read_shard_trajectory(shard: Path, n_joints: int) -> tuple[list[list[float]], list[list[float]]]:
+    """(joints, actions) per step, from the ``meta.json`` of every sample of a shard, in step order."""
+    steps: dict[int, dict[str, Any]] = {}
+    with tarfile.open(shard) as tar:
+        for member in tar:
+            if member.name.endswith("." + META_FIELD):
+                meta = json.loads(tar.extractfile(member).read())
+                steps[int(meta["index"])] = meta
+    if not steps or sorted(steps) != list(range(len(steps))):
+        raise ValueError(f"steps {sorted(steps)[:5]}... are not 0..{len(steps) - 1}")
+    joints = [steps[i]["joints"] for i in range(len(steps))]
+    if any(len(q) != n_joints for q in joints):
+        raise ValueError(f"joints do not have {n_joints} values")
+    return joints, [steps[i]["action"] for i in range(len(steps))]
 
 
 def build_manifest(header: dict[str, Any], entries: list[EpisodeEntry]) -> dict[str, Any]:

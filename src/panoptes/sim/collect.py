@@ -210,8 +210,10 @@ def _worker_results(cfg: CollectConfig):
 def _worker_init(cfg: CollectConfig) -> None:
     import signal
 
+    from panoptes.processes import die_with_parent
     from panoptes.sim.tasks import get_task
 
+    die_with_parent()  # a killed parent takes its workers with it, mid-episode or not
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     global _WORKER_ENV, _WORKER_NOISE
     _WORKER_NOISE = (cfg.action_noise, cfg.noise_tau_s)
