@@ -14,6 +14,7 @@ once its own small errors move the robot there.
 
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,7 @@ class CollectSummary:
     committed: int = 0
     discarded: int = 0
     interrupted: bool = False
+    signum: int | None = None  # the signal that interrupted it (SIGINT for a plain Ctrl-C)
     steps: int = 0
     scores: list[float] = field(default_factory=list)
     seconds: float = 0.0
@@ -179,8 +181,9 @@ def collect(cfg: CollectConfig) -> CollectSummary:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(score=f"{np.mean(summary.scores):.2f}", kept=summary.committed)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         summary.interrupted = True
+        summary.signum = getattr(e, "signum", signal.SIGINT)
     finally:
         summary.seconds = time.perf_counter() - start
         if bar is not None:
@@ -210,8 +213,10 @@ def _worker_results(cfg: CollectConfig):
 def _worker_init(cfg: CollectConfig) -> None:
     import signal
 
+    from panoptes.processes import die_with_parent
     from panoptes.sim.tasks import get_task
 
+    die_with_parent()  # a killed parent takes its workers with it, mid-episode or not
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     global _WORKER_ENV, _WORKER_NOISE
     _WORKER_NOISE = (cfg.action_noise, cfg.noise_tau_s)
