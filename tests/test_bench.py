@@ -90,8 +90,23 @@ def test_bench_all_lists_the_standard_set():
     from panoptes.cli.main import build_parser
 
     names = [argv[0] for argv in standard_set()]
-    assert set(names) == {"inference", "train", "data", "sim", "fk"}
-    assert all("--baseline" in argv for argv in standard_set())
+    assert set(names) == {"inference", "train", "data", "sim", "fk", "contention"}
+    # contention's same-run baseline is the run without the busy processes
+    assert all("--baseline" in argv for argv in standard_set() if argv[0] != "contention")
     parser = build_parser()
     for argv in standard_set():  # every line of `make bench` parses
         assert parser.parse_args(["bench", *argv]).bench_command == argv[0]
+
+
+def test_bench_contend_starts_busy_processes_for_the_run(capsys):
+    records = figures(capsys, "fk", "--repeats", "2", "--configs", "20", "--contend", "1")
+    assert all(r["machine"]["contend"] == 1 for r in records)
+
+
+@pytest.mark.slow  # two bench processes: about 25 s here
+def test_bench_contention_compares_with_and_without_a_busy_core(capsys):
+    argv = ["contention", "--workloads", "chunk", "--repeats", "1", "--busy", "1"]
+    (record,) = figures(capsys, *argv)
+    assert record["figure"] == "chunk_s" and record["variant"] == "busy1"
+    assert record["ratio"]["vs_quiet"] > 0 and "met" in record["target"]
+    assert record["extra"]["threads_quiet"] == [1] and record["extra"]["threads_contended"] == [1]

@@ -23,10 +23,12 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -36,6 +38,9 @@ import numpy as np
 
 def log(message: str) -> None:
     print(f"[bench] {message}", file=sys.stderr, flush=True)
+
+
+CONTEND = 0  # set by the command line while --contend N processes run
 
 
 # ---- the machine --------------------------------------------------------------------------------------
@@ -65,6 +70,8 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "contend": CONTEND,  # busy processes this bench started beside itself (--contend)
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
     }
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
@@ -78,10 +85,27 @@ def threads() -> int:
 
 
 def set_threads(n: int | None) -> None:
-    import torch
+    """``n`` threads, or (None) the free cores: ``panoptes.threads.configure``."""
+    from panoptes.threads import configure
 
-    if n is not None:
-        torch.set_num_threads(n)
+    configure(n, why="bench")
+
+
+@contextmanager
+def busy_processes(n: int, settle_s: float = 0.5) -> Iterator[list[int]]:
+    """``n`` processes spinning one core each (``--contend N``: a stand-in for other work on the
+    machine) for the duration of the block; yields their pids. They are started ``settle_s`` before
+    the block runs (so a thread choice made in it sees them) and killed after it, whatever happens."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        if procs:
+            time.sleep(settle_s)
+        yield [p.pid for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
 
 
 # ---- statistics and figures -----------------------------------------------------------------------------

@@ -25,6 +25,12 @@ BENCHES = {
     "data": ("panoptes.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
     "sim": ("panoptes.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
     "fk": ("panoptes.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
+    "contention": (
+        "panoptes.bench.contention",
+        "training, cache build, chunk and collection with a core busy, against without, same command",
+        CPU,
+        2,
+    ),
 }
 
 
@@ -47,7 +53,16 @@ def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
     p.add_argument("--experiment", default=experiment, help=f"experiment file (default {experiment})")
     p.add_argument("--baseline", action="store_true", help="also measure the naive path in the same run")
     p.add_argument("--repeats", type=int, default=repeats, help=f"timed repeats per variant (default {repeats})")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: the free cores, see panoptes.threads)"
+    )
+    p.add_argument(
+        "--contend",
+        type=int,
+        default=0,
+        metavar="N",
+        help="start N busy processes (one core each) for the duration of the run: throughput with other work",
+    )
     p.add_argument(
         "--weights", default="random", help="encoder.weights (default random: speed does not depend on them)"
     )
@@ -56,12 +71,19 @@ def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
 
 def _runner(module: str):
     def run(args: argparse.Namespace) -> int:
-        from panoptes.bench.common import set_threads
+        from panoptes.bench import common
 
         if args.repeats < 1:
             raise SystemExit(f"--repeats must be >= 1, got {args.repeats}")
-        set_threads(args.threads)
-        importlib.import_module(module).run(args)
+        if args.contend < 0:
+            raise SystemExit(f"--contend must be >= 0, got {args.contend}")
+        with common.busy_processes(args.contend):
+            common.CONTEND = args.contend
+            try:
+                common.set_threads(args.threads)  # after the busy processes started: the free cores see them
+                importlib.import_module(module).run(args)
+            finally:
+                common.CONTEND = 0
         return 0
 
     return run
@@ -78,6 +100,7 @@ def standard_set(quick: bool = False) -> list[list[str]]:
         ["data", "--baseline", "--memory", *r(3)],
         ["fk", "--baseline", *r(20)],
         ["sim", "--experiment", CPU, "--baseline", *r(5)],
+        ["contention", "--experiment", CPU, "--busy", "1", "--repeats", "1" if quick else "2"],
     ]
 
 
@@ -87,6 +110,8 @@ def run_all(args: argparse.Namespace) -> int:
     parser = build_parser()
     threads = ["--threads", str(args.threads)] if args.threads else []
     for argv in standard_set(args.quick):
+        if argv[0] == "contention":  # each process chooses its threads from the free cores: the point
+            threads = []
         ns = parser.parse_args(["bench", *argv[:1], *threads, *argv[1:]])
         ns.func(ns)
     return 0

@@ -8,6 +8,8 @@ import sys
 
 import yaml
 
+from panoptes import threads
+
 
 def register(subparsers) -> None:
     sim = subparsers.add_parser("sim", help="simulated RoboPanoptes: collect demonstrations, evaluate policies")
@@ -25,6 +27,7 @@ def register(subparsers) -> None:
     c.add_argument("--action-noise", type=float, default=0.0, metavar="RAD",
                    help="perturb the executed targets (DART); the recorded action stays the expert's")  # fmt: skip
     c.add_argument("--no-progress", action="store_true")
+    threads.add_argument(c)
     c.set_defaults(func=_collect)
 
     e = sub.add_parser("eval", help="closed-loop rollouts of a policy under a scenario")
@@ -44,6 +47,7 @@ def register(subparsers) -> None:
     e.add_argument("--T-a", dest="T_a", type=int, default=None, help="executed actions per chunk")
     e.add_argument("--async", dest="asynchronous", action="store_true", help="inference beside execution")
     e.add_argument("--no-sheets", action="store_true")
+    threads.add_argument(e)
     e.set_defaults(func=_eval)
 
 
@@ -68,6 +72,7 @@ def _collect(args: argparse.Namespace) -> int:
         task_overrides=parse_sets(args.set), min_score=args.min_score, progress=not args.no_progress,
         workers=args.workers, action_noise=args.action_noise,
     )  # fmt: skip
+    threads.from_args(args, "collection")
     s = collect(cfg)
     what = "interrupted: kept" if s.interrupted else "wrote"
     print(
@@ -89,6 +94,7 @@ def _eval(args: argparse.Namespace) -> int:
         experiment=args.experiment, variant=args.variant, T_a=args.T_a, asynchronous=args.asynchronous,
         sheets=not args.no_sheets,
     )  # fmt: skip
+    threads.from_args(args, "evaluation")
     r = evaluate(args.checkpoint, cfg)
     json.dump({k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")},
               sys.stdout, indent=1)  # fmt: skip

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from panoptes import threads
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an experiment: panoptes train --experiment FILE [key=value ...]")
@@ -16,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a compute profile merged after base.yaml, e.g. experiments/cpu.yaml",
     )
     p.add_argument("overrides", nargs="*", help="config overrides such as data.path=data/sweep train.max_steps=100")
+    threads.add_argument(p)
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("describe", help="the model an experiment builds: parameters, memory tokens, action shape")
@@ -31,6 +34,7 @@ def run_train(args: argparse.Namespace) -> int:
     from panoptes.training.fit import train
 
     cfg = load_experiment(args.experiment, args.overrides, profiles=args.profile)
+    threads.from_args(args, "training")
     result = train(cfg)
     print(f"checkpoint: {result.checkpoint}")
     print(f"run dir:    {result.run_dir}")

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from panoptes import threads
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest
@@ -167,6 +168,7 @@ def build_feature_cache(
     image_hw: tuple[int, int] | None = None,
 ) -> FeatureCache:
     """Build what is missing or stale and return the cache (reused episodes are not touched)."""
+    threads.configure(why="the feature cache")  # the free cores, unless chosen already
     root = Path(root)
     manifest = read_manifest(root)
     if settings.jitter_variants and jitter is None:

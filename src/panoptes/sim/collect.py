@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from panoptes import threads
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.sim.env import SimConfig, SimRobot
@@ -124,6 +125,7 @@ def collect(cfg: CollectConfig) -> CollectSummary:
     from panoptes.sim.tasks import get_task
 
     default_gl()
+    threads.configure(why="collection")  # the free cores, unless chosen already
 
     task = get_task(cfg.task, **cfg.task_overrides)
     env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height))

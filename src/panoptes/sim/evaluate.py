@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from panoptes import threads
 from panoptes.runtime.faults import FaultyFrameSource
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
@@ -90,6 +91,7 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     from panoptes.sim.tasks import get_task
 
     default_gl()  # before the policy's kinematics import mujoco
+    threads.configure(why="evaluation")  # the free cores, unless chosen already
 
     scenario = get_scenario(cfg.scenario)
     policy, variant, blink = resolve_policy(spec, cfg)

@@ -12,6 +12,7 @@ from typing import Any
 
 import yaml
 
+from panoptes import threads
 from panoptes.config import ExperimentConfig
 from panoptes.robot.registry import get_robot
 
@@ -118,6 +119,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
+    threads.configure(why="training")  # the free cores, unless --threads / OMP_NUM_THREADS chose
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     robot = get_robot(cfg.robot)
     run_dir, owner = resolve_run_dir(cfg)
