@@ -96,7 +96,9 @@ def busy_processes(n: int, settle_s: float = 0.5) -> Iterator[list[int]]:
     """``n`` processes spinning one core each (``--contend N``: a stand-in for other work on the
     machine) for the duration of the block; yields their pids. They are started ``settle_s`` before
     the block runs (so a thread choice made in it sees them) and killed after it, whatever happens."""
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    # Each spins until it is killed or its parent is gone (a killed bench leaves nothing behind).
+    spin = f"import os\nwhile os.getppid() == {os.getpid()}:\n    for _ in range(1_000_000): pass"
+    procs = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(n)]
     try:
         if procs:
             time.sleep(settle_s)

@@ -36,7 +36,7 @@ WORKLOADS = ("train", "chunk", "collect")
 # workload -> (bench argv after the subcommand, [(figure, variant, name, higher_is_better)])
 _PLANS = {
     "train": (
-        ["train", "--repeats", "3"],
+        ["train", "--repeats", "3", "--batch-size", "32"],  # batch 32: a smaller dataset to write and encode
         [
             ("samples_per_s", "cache", "train_samples_per_s", True),
             ("cache_build_images_per_s", "clean", "cache_build_images_per_s", True),

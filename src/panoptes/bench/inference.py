@@ -29,6 +29,7 @@ from panoptes.bench.workloads import (
 )
 
 PAPER_TARGET_S = 2.3  # issue 5: paper configuration on this CPU, >= 4x faster than the 9.2 s reference
+LOOP_TARGET_S = 0.5  # issue 15: paper configuration, prefetch plus chunk call, on this CPU
 CPU_TARGET_S = 0.1  # issue 5: the cpu experiment, so a 10 Hz loop is possible on 2 cores
 
 
@@ -44,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame-size", default=None, help="raw frame HxW (default: the encoder's input, e.g. 224x224)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--memory", action="store_true", help="also peak RSS of each path, each in its own process")
+    p.add_argument(
+        "--loop",
+        action="store_true",
+        help="also the runner's schedule per chunk: prefetch the older step, then the chunk (both steps new)",
+    )
     p.add_argument("--no-isolate", dest="isolate", action="store_false", help="memory probes in this process (tests)")
 
 
@@ -116,14 +122,16 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             "denoise_per_step_s": median(engine.stats.denoise_s) / n_steps,
         }
         if args.baseline:
-            ratio["speedup_vs_baseline"] = median(times["baseline"]) / med
+            ratio["speedup_vs_baseline"] = median(times["baseline"]) / med  # the headline: the same run
             diffs = [(outputs[name][i] - outputs["baseline"][i]).abs().max().item() for i in range(args.repeats)]
             extra["max_action_diff_rad"] = max(diffs)
         tgt = None
         if is_paper_config(cfg) and args.batch == 1:
-            ratio["speedup_vs_reference_9.2s"] = REFERENCE.chunk_s / med
+            extra["stored_reference"] = stored_reference(REFERENCE.chunk_s, REFERENCE.chunk_s / med)
             tgt = target(
-                PAPER_TARGET_S, med, what="paper configuration, one chunk on this CPU (>= 4x the 9.2 s reference)"
+                PAPER_TARGET_S,
+                med,
+                what="paper configuration, one chunk on this CPU (>= 4x the stored 9.2 s reference, another day)",
             )
         elif is_cpu_profile(cfg) and args.batch == 1:
             tgt = target(CPU_TARGET_S, med, what="cpu experiment, one chunk on 2 cores (a 10 Hz loop)")
@@ -145,8 +153,9 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             "images_encoded_per_call": policy.T_o * policy.n_cameras * args.batch,
         }
         if is_paper_config(cfg) and args.batch == 1:
-            base_extra["reference_chunk_s"] = REFERENCE.chunk_s
-            base_extra["baseline_vs_reference"] = REFERENCE.chunk_s / median(times["baseline"])
+            base_extra["stored_reference"] = stored_reference(
+                REFERENCE.chunk_s, REFERENCE.chunk_s / median(times["baseline"])
+            )
         naive = "naive: WholeBodyPolicy.predict_action on raw frames; re-encodes every frame, fp32, no cache, no jitter"
         fig = Figure(
             bench="inference",
@@ -158,8 +167,97 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             extra=base_extra,
         )
         records.append(emit(fig))
+    _headline(records)
+    if args.loop:
+        records += loop_figures(args, cfg, policy, robot, engines, frame_hw, config)
     if args.memory:
         records += memory_figures(args, config)
+    return records
+
+
+def stored_reference(value: float, ratio: float) -> dict[str, Any]:
+    """A published figure stored in the code (``workloads.REFERENCE``, measured in issue 5 on another
+    day): context, never the headline; the same-run baseline (``--baseline``) is."""
+    return {"value": value, "ratio": round(ratio, 3), "note": "stored reference, not measured in this run"}
+
+
+def _headline(records: list[dict[str, Any]]) -> None:
+    base = next((r for r in records if r.get("variant") == "baseline"), None)
+    for r in records:
+        line = f"inference: {r['variant']} {r['median']:.4g} s"
+        if base is not None and r is not base:
+            line += f"; same-run baseline {base['median']:.4g} s ({base['median'] / r['median']:.2f}x)"
+        ref = (r.get("extra") or {}).get("stored_reference")
+        if ref:
+            line += f"; stored reference {ref['value']} s from another day: {ref['ratio']:.2f}x"
+        log(line)
+
+
+def loop_figures(args, cfg, policy, robot, engines, frame_hw, config) -> list[dict[str, Any]]:
+    """The wall-clock runner's work per chunk when the policy is asked for a chunk every T_a ticks:
+    both of the chunk's T_o = 2 steps are new; the older one is prefetched at its own tick (its 21
+    encodings off the critical path), then the chunk call encodes the newest step and denoises.
+    ``loop_critical_s`` is the chunk call, ``loop_total_s`` prefetch plus chunk: the compute one
+    chunk costs the machine."""
+    import torch
+
+    if policy.T_o != 2:
+        log(f"inference --loop: T_o = {policy.T_o}; the schedule measured here is for T_o = 2, skipped")
+        return []
+    n = args.repeats + 1
+    stream = ObservationStream(robot, policy.n_cameras, policy.T_o, frame_hw, 2 * n + 2, B=args.batch, seed=1)
+    variants = {}
+    parts: dict[str, dict[str, list[float]]] = {}
+    for name, engine in engines.items():
+
+        def call(i: int, engine=engine, name=name) -> None:
+            k = 2 * (i + 1) + 1  # chunk i: steps k - 1 and k, neither seen before
+            obs = stream.obs(k)
+            t0 = time.perf_counter()
+            engine.prefetch({key: v[:, :1] for key, v in obs.items()})
+            t1 = time.perf_counter()
+            engine.predict_action(obs, generator=torch.Generator().manual_seed(i))
+            t2 = time.perf_counter()
+            if i >= 0:
+                p = parts.setdefault(name, {"prefetch": [], "critical": []})
+                p["prefetch"].append(t1 - t0)
+                p["critical"].append(t2 - t1)
+
+        variants[f"loop-{name}"] = call
+    log(f"inference --loop: prefetch + chunk per chunk, variants {list(variants)}")
+    times = interleaved(variants, args.repeats, warmup=1)
+    records = []
+    for name in engines:
+        p = parts[name]
+        crit = p["critical"]
+        total = times[f"loop-{name}"]
+        for figure, samples in (("loop_critical_s", crit), ("loop_total_s", total)):
+            tgt = None
+            if is_paper_config(cfg) and args.batch == 1:
+                tgt = target(
+                    LOOP_TARGET_S, median(samples), what="issue 15: one paper-config chunk <= 0.5 s, prefetch counted"
+                )
+            records.append(
+                emit(
+                    Figure(
+                        bench="inference",
+                        figure=figure,
+                        variant=name,
+                        unit="s",
+                        samples=samples,
+                        config={
+                            **config,
+                            "engine": engines[name].describe(),
+                            "schedule": "prefetch older step, then chunk",
+                        },
+                        target=tgt if figure == "loop_total_s" else None,
+                        extra={"prefetch_s": median(p["prefetch"]), "critical_s": median(crit)},
+                    )
+                )
+            )
+        log(
+            f"inference --loop: {name} critical {median(crit):.3f} s, prefetch {median(p['prefetch']):.3f} s, total {median(total):.3f} s"
+        )
     return records
 
 

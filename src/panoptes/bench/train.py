@@ -232,20 +232,27 @@ def _figures(cfg, args, batch: int, results: dict[str, dict], variants: dict[str
         ratio, tgt = {}, None
         if base_rate and name != "baseline":
             ratio["vs_baseline"] = median(rate) / base_rate
-        if paper and batch == 2:
-            ratio["vs_reference_0.087"] = median(rate) / REFERENCE.train_samples_per_s
+        stored = None
+        if paper and batch == 2:  # a stored figure from another day: context, not the headline
+            stored = {
+                "value": REFERENCE.train_samples_per_s,
+                "ratio": round(median(rate) / REFERENCE.train_samples_per_s, 3),
+                "note": "stored reference, not measured in this run",
+            }
             if name == "cache":
                 tgt = target(
                     TARGET_VS_REFERENCE * REFERENCE.train_samples_per_s,
                     median(rate),
                     at_most=False,
-                    what="paper configuration with the feature cache: >= 30x the reference's 0.087 samples/s",
+                    what="paper configuration with the feature cache: >= 30x the stored reference's 0.087 samples/s",
                 )
         extra = {
             "step_s": median(r["step_s"]),
             "peak_rss_mb": r["peak_rss_mb"],
             "images_encoded_per_step": r["images_per_step"],
         }
+        if stored:
+            extra["stored_reference"] = stored
         if paper and batch == 2:
             extra["reference_peak_rss_mb"] = REFERENCE.train_peak_gb * 1024
         records.append(
