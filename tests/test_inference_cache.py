@@ -234,3 +234,39 @@ def test_asynchronous_runner_prefetches_on_the_inference_thread(policy):
     engine, stats = _run(policy, WallClock(), 1.8, asynchronous=True)
     assert stats.chunks >= 2 and stats.prefetches >= 1
     assert engine.stats.steps_reused >= stats.prefetches
+
+
+def test_prepared_bf16_encoder_folds_quickgelu_exactly_and_leaves_the_policy_alone():
+    from panoptes.config import EncoderConfig
+    from panoptes.encoders.base import build_encoder
+    from panoptes.runtime.inference import prepare_bf16_encoder
+
+    torch.manual_seed(0)
+    enc = build_encoder(EncoderConfig(name="clip-vit-b16", weights="random", input_size=32))  # 4 patches: fast
+    x = torch.randn(3, 3, 32, 32)
+    with torch.no_grad():
+        ref = enc(x)
+        folded, n = prepare_bf16_encoder(enc, dtype=None)  # the fold alone, fp32
+        assert n == 12 and all(type(b.mlp.act) is torch.nn.SiLU for b in folded.backbone.blocks)
+        torch.testing.assert_close(folded(x), ref, rtol=1e-4, atol=1e-4)  # the same function
+        assert type(enc.backbone.blocks[0].mlp.act).__name__ == "QuickGELU"  # the original untouched
+        assert enc.backbone.blocks[0].mlp.fc1.weight.dtype == torch.float32
+        fast, _ = prepare_bf16_encoder(enc)
+        linears = [m for m in fast.modules() if isinstance(m, torch.nn.Linear)]
+        assert linears and all(m.weight.dtype == torch.bfloat16 for m in linears)
+        assert fast.backbone.norm.weight.dtype == torch.float32  # norms stay fp32, as under autocast
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = fast(x).float()
+    assert (got - ref).abs().max() < 0.05 * ref.abs().max()  # bf16 rounding only
+
+
+def test_engine_prepares_its_bf16_encoder_only_off_the_exact_mode(policy):
+    obs = stream(policy, 2)[1]
+    ref = naive(policy, obs, seed=0)
+    bf16 = InferenceEngine(policy, InferenceConfig(precision="bf16"))
+    assert bf16.encoder_prepared and bf16._encoder is not policy.encoder
+    got = bf16.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    assert (got - ref).abs().max() < 0.1
+    plain = InferenceEngine(policy, InferenceConfig(precision="bf16", prepare_encoder=False))
+    assert not plain.encoder_prepared and not InferenceEngine(policy, InferenceConfig(exact=True)).encoder_prepared
+    assert all(p.dtype == torch.float32 for p in policy.parameters())  # the policy is never modified

@@ -73,6 +73,9 @@ class InferenceConfig:
     # paper's ViT 1.4x faster; the denoiser 1.2x faster at 256 wide in fp32, 1.6x slower at 768 in bf16.
     compile: tuple[str, ...] = ()
     cuda_graphs: bool = True  # replay the denoiser from a CUDA graph (CUDA only)
+    # bf16 encoder on a CPU: a copy with bf16 matrices and QuickGELU folded into SiLU
+    # (``prepare_bf16_encoder``); False keeps the policy's encoder under autocast as it is.
+    prepare_encoder: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "precision", Precision(self.precision))
@@ -114,6 +117,49 @@ def use_bf16(precision: Precision | str, device: torch.device, width: int | None
     if device.type != "cpu" or not cpu_has_amx_bf16():
         return False
     return width is None or width >= BF16_DECODER_MIN_WIDTH
+
+
+def prepare_bf16_encoder(
+    encoder: nn.Module, *, copy_first: bool = True, dtype: torch.dtype | None = torch.bfloat16
+) -> tuple[nn.Module, int]:
+    """A copy of ``encoder`` for bf16 inference on a CPU, and how many QuickGELU it folded.
+
+    - Every ``nn.Linear`` and ``nn.Conv2d`` holds bf16 weights: under autocast a fp32 weight is cast
+      at every call (86 M parameters for ViT-B/16, each forward); a bf16 one is used as it is. Norms,
+      embeddings and the class token stay fp32, as autocast keeps them.
+    - timm's ``Mlp`` with QuickGELU, ``fc2(h * sigmoid(1.702 h))`` with ``h = fc1(x)``, becomes
+      ``fc2'(silu(fc1'(x)))`` with fc1 scaled by 1.702 and fc2 by 1 / 1.702: the same function (exact
+      in real arithmetic), one fused elementwise kernel instead of three passes over the MLP's widest
+      activation (measured here in eager bf16: the three took as long as all the matrix products).
+
+    ``dtype=None`` folds without casting (the fold alone, for tests).
+    """
+    if copy_first:
+        encoder = copy.deepcopy(encoder)
+    folded = 0
+    with torch.no_grad():
+        for m in encoder.modules():
+            fc1, act, fc2 = (getattr(m, k, None) for k in ("fc1", "act", "fc2"))
+            if (
+                isinstance(fc1, nn.Linear)
+                and isinstance(fc2, nn.Linear)
+                and type(act).__name__ == "QuickGELU"
+                and isinstance(getattr(m, "drop1", nn.Identity()), nn.Dropout | nn.Identity)
+                and isinstance(getattr(m, "norm", nn.Identity()), nn.Identity)
+            ):
+                fc1.weight.mul_(QUICKGELU_SCALE)
+                if fc1.bias is not None:
+                    fc1.bias.mul_(QUICKGELU_SCALE)
+                fc2.weight.div_(QUICKGELU_SCALE)
+                m.act = nn.SiLU()
+                folded += 1
+        for m in encoder.modules():
+            if dtype is not None and isinstance(m, nn.Linear | nn.Conv2d):
+                m.to(dtype)
+    return encoder, folded
+
+
+QUICKGELU_SCALE = 1.702  # QuickGELU(h) = h * sigmoid(1.702 h) = silu(1.702 h) / 1.702
 
 
 @dataclass
@@ -163,6 +209,12 @@ class InferenceEngine:
         encoder = policy.encoder
         if self.channels_last:
             encoder = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
+        # bf16 on a CPU: the encoder's matrices cast once here, not at every call, and QuickGELU folded
+        # into SiLU (see ``prepare_bf16_encoder``).
+        self.encoder_prepared = self.config.prepare_encoder and self.encoder_bf16 and device.type == "cpu"
+        self.folded_quickgelu = 0
+        if self.encoder_prepared:
+            encoder, self.folded_quickgelu = prepare_bf16_encoder(encoder, copy_first=not self.channels_last)
         self._encoder = encoder
         self._backbone: Callable[[torch.Tensor], torch.Tensor] = encoder
         self._denoise: Callable[..., torch.Tensor] = policy.denoise
@@ -189,6 +241,9 @@ class InferenceEngine:
             "exact": self.config.exact,
             "cached_kv_denoiser": self.cached_kv,
             "channels_last": self.channels_last,
+            "encoder_prepared": (
+                f"bf16 matrices, {self.folded_quickgelu} QuickGELU folded into SiLU" if self.encoder_prepared else False
+            ),
             "compile": list(self.config.compile),
             "cuda_graphs": self.graphs,
             "num_inference_steps": self.num_inference_steps,
