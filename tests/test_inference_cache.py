@@ -270,3 +270,15 @@ def test_engine_prepares_its_bf16_encoder_only_off_the_exact_mode(policy):
     plain = InferenceEngine(policy, InferenceConfig(precision="bf16", prepare_encoder=False))
     assert not plain.encoder_prepared and not InferenceEngine(policy, InferenceConfig(exact=True)).encoder_prepared
     assert all(p.dtype == torch.float32 for p in policy.parameters())  # the policy is never modified
+
+
+def test_step_token_keys_and_values_are_computed_once_per_ddim_step(policy):
+    engine = InferenceEngine(policy, InferenceConfig(precision="fp32"))
+    obs = stream(policy, 3)
+    first = engine.predict_action(obs[1], generator=torch.Generator().manual_seed(0))
+    assert len(engine._kv._step_kv) == engine.num_inference_steps  # one entry per DDIM step number
+    cached = {k: v[0][0] for k, v in engine._kv._step_kv.items()}
+    engine.predict_action(obs[2], generator=torch.Generator().manual_seed(0))
+    assert len(engine._kv._step_kv) == engine.num_inference_steps
+    assert all(engine._kv._step_kv[k][0][0] is t for k, t in cached.items())  # reused, not recomputed
+    torch.testing.assert_close(first, naive(policy, obs[1], seed=0), rtol=0, atol=1e-5)

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+STEP_KV_KEPT = 4096  # step-token keys/values kept (one per DDIM step number and dtype)
 KV = tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]  # per-layer memory keys, values; attention mask
 
 
@@ -40,12 +41,29 @@ class CachedKVDenoiser:
         self.self_qkv = [_split_in_proj(layer.self_attn, dtype) for layer in self.layers]
         self.cross_qkv = [_split_in_proj(layer.multihead_attn, dtype) for layer in self.layers]
         self._step: Callable[..., torch.Tensor] = torch.compile(self.step, dynamic=False) if compile else self.step
+        self._step_kv: dict[tuple, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}
 
     def bind(self, memory: torch.Tensor, mask: torch.Tensor) -> Callable[..., torch.Tensor]:
         """The denoiser for one chunk: ``fn(sample, steps, memory, mask)`` as ``WholeBodyPolicy.denoise``,
         for the ``memory`` (B, L, d) and ``mask`` (B, L) given here (the call's own are ignored)."""
         kv = self.memory_kv(memory, mask)
-        return lambda sample, steps, _memory=None, _mask=None: self._step(sample, steps, *kv)
+        return lambda sample, steps, _memory=None, _mask=None: self._step(sample, steps, *kv, *self.step_kv(steps))
+
+    def step_kv(self, steps: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Per layer, the cross-attention key and value of the diffusion-step token (B, H, 1, d / H).
+        They depend on the step number and the weights only, and a chunk's DDIM steps are the same
+        every chunk, so they are computed once per step number (and autocast dtype), not per call."""
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
+        key = (tuple(steps.tolist()), dtype, steps.device)
+        hit = self._step_kv.get(key)
+        if hit is None:
+            if len(self._step_kv) >= STEP_KV_KEPT:
+                self._step_kv.clear()
+            token = self.policy.step_token(steps)  # (B, 1, d)
+            keys = [self._heads(F.linear(token, *wk)) for _, wk, _ in self.cross_qkv]
+            values = [self._heads(F.linear(token, *wv)) for _, _, wv in self.cross_qkv]
+            hit = self._step_kv[key] = (keys, values)
+        return hit
 
     def memory_kv(self, memory: torch.Tensor, mask: torch.Tensor) -> KV:
         keys, values = [], []
@@ -64,22 +82,24 @@ class CachedKVDenoiser:
         keys: list[torch.Tensor],
         values: list[torch.Tensor],
         keep: torch.Tensor,
+        step_keys: list[torch.Tensor],
+        step_values: list[torch.Tensor],
     ) -> torch.Tensor:
-        """noisy actions (B, T_p, J), steps (B,) and the chunk's memory keys/values -> (B, T_p, J)."""
+        """noisy actions (B, T_p, J), steps (B,), the chunk's memory keys/values and the step token's
+        (``step_kv``) -> (B, T_p, J)."""
         tr = self.transformer
-        step_token = self.policy.step_token(steps)  # (B, 1, d)
         x = tr.action_proj(sample) + tr.action_position  # (B, T_p, d); dropout is off in eval
-        for layer, k_mem, v_mem, self_w, cross_w in zip(self.layers, keys, values, self.self_qkv, self.cross_qkv):
+        layers = zip(self.layers, keys, values, step_keys, step_values, self.self_qkv, self.cross_qkv, strict=True)
+        for layer, k_mem, v_mem, k_step, v_step, self_w, cross_w in layers:
             h = layer.norm1(x)
             q, k, v = (self._heads(F.linear(h, *w)) for w in self_w)
             a = F.scaled_dot_product_attention(q, k, v)
             x = x + F.linear(self._merge(a), layer.self_attn.out_proj.weight, layer.self_attn.out_proj.bias)
 
             h = layer.norm2(x)
-            wq, wk, wv = cross_w
-            q = self._heads(F.linear(h, *wq))
-            k = torch.cat([self._heads(F.linear(step_token, *wk)), k_mem.to(q.dtype)], dim=2)
-            v = torch.cat([self._heads(F.linear(step_token, *wv)), v_mem.to(q.dtype)], dim=2)
+            q = self._heads(F.linear(h, *cross_w[0]))
+            k = torch.cat([k_step.to(q.dtype), k_mem.to(q.dtype)], dim=2)
+            v = torch.cat([v_step.to(q.dtype), v_mem.to(q.dtype)], dim=2)
             a = F.scaled_dot_product_attention(q, k, v, attn_mask=keep)
             out = layer.multihead_attn.out_proj
             x = x + F.linear(self._merge(a), out.weight, out.bias)
