@@ -43,8 +43,12 @@ def variants(records: list[dict], figure: str) -> set[str]:
 
 
 def test_bench_inference(capsys):
-    records = figures(capsys, "inference", "--baseline", "--repeats", "2", "--frame-size", "24x32")
-    assert variants(records, "chunk_s") == {"engine", "baseline"}
+    argv = ["inference", "--baseline", "--repeats", "2", "--frame-size", "24x32", "--loop", "--unprepared"]
+    records = figures(capsys, *argv)
+    assert variants(records, "chunk_s") == {"engine", "engine-unprepared", "baseline"}
+    assert variants(records, "loop_total_s") == variants(records, "loop_critical_s") == {"engine", "engine-unprepared"}
+    loop = next(r for r in records if r["figure"] == "loop_total_s" and r["variant"] == "engine")
+    assert loop["extra"]["prefetch_s"] > 0 and loop["extra"]["cpu_s_per_chunk"] > 0
     engine = next(r for r in records if r.get("variant") == "engine")
     assert engine["ratio"]["speedup_vs_baseline"] > 0 and engine["extra"]["images_encoded_per_call"] == 4
 

@@ -46,6 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--memory", action="store_true", help="also peak RSS of each path, each in its own process")
     p.add_argument(
+        "--unprepared",
+        action="store_true",
+        help="also the engine without its prepared bf16 encoder (autocast over the fp32 encoder, issue 5's)",
+    )
+    p.add_argument(
         "--loop",
         action="store_true",
         help="also the runner's schedule per chunk: prefetch the older step, then the chunk (both steps new)",
@@ -67,6 +72,11 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps)
         )
     }
+    if args.unprepared:
+        engines["engine-unprepared"] = InferenceEngine(
+            policy,
+            InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps, prepare_encoder=False),
+        )
     if args.compile:
         engines[f"engine-compiled-{args.compile.replace(',', '+')}"] = InferenceEngine(
             policy, InferenceConfig(precision=args.precision, num_inference_steps=args.ddim_steps, compile=args.compile)
@@ -213,15 +223,16 @@ def loop_figures(args, cfg, policy, robot, engines, frame_hw, config) -> list[di
         def call(i: int, engine=engine, name=name) -> None:
             k = 2 * (i + 1) + 1  # chunk i: steps k - 1 and k, neither seen before
             obs = stream.obs(k)
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             engine.prefetch({key: v[:, :1] for key, v in obs.items()})
             t1 = time.perf_counter()
             engine.predict_action(obs, generator=torch.Generator().manual_seed(i))
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             if i >= 0:
-                p = parts.setdefault(name, {"prefetch": [], "critical": []})
+                p = parts.setdefault(name, {"prefetch": [], "critical": [], "cpu": []})
                 p["prefetch"].append(t1 - t0)
                 p["critical"].append(t2 - t1)
+                p["cpu"].append(c2 - c0)
 
         variants[f"loop-{name}"] = call
     log(f"inference --loop: prefetch + chunk per chunk, variants {list(variants)}")
@@ -251,12 +262,19 @@ def loop_figures(args, cfg, policy, robot, engines, frame_hw, config) -> list[di
                             "schedule": "prefetch older step, then chunk",
                         },
                         target=tgt if figure == "loop_total_s" else None,
-                        extra={"prefetch_s": median(p["prefetch"]), "critical_s": median(crit)},
+                        extra={
+                            "prefetch_s": median(p["prefetch"]),
+                            "critical_s": median(crit),
+                            # CPU seconds of this process per chunk (all threads): the compute, whatever
+                            # else shares the machine
+                            "cpu_s_per_chunk": median(p["cpu"]),
+                        },
                     )
                 )
             )
         log(
-            f"inference --loop: {name} critical {median(crit):.3f} s, prefetch {median(p['prefetch']):.3f} s, total {median(total):.3f} s"
+            f"inference --loop: {name} critical {median(crit):.3f} s, prefetch {median(p['prefetch']):.3f} s, "
+            f"total {median(total):.3f} s, {median(p['cpu']):.3f} CPU s per chunk"
         )
     return records
 
