@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from panoptes import threads
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an experiment: panoptes train --experiment FILE [key=value ...]")
@@ -25,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a compute profile merged after base.yaml, e.g. experiments/cpu.yaml",
     )
     p.add_argument("overrides", nargs="*", help="config overrides such as data.path=data/sweep train.max_steps=100")
+    threads.add_argument(p)
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("describe", help="the model an experiment builds: parameters, memory tokens, action shape")
@@ -63,6 +66,7 @@ def run_train(args: argparse.Namespace) -> int:
     from panoptes.training.fit import train
 
     cfg, run_dir = resolve_resume(args)
+    threads.from_args(args, "training")
     if run_dir is not None:
         print(f"resuming {run_dir}")
     result = train(cfg, resume=run_dir)

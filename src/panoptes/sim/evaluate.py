@@ -22,6 +22,7 @@ import numpy as np
 
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
+from panoptes import threads
 from panoptes.runtime.faults import FaultyFrameSource
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
@@ -96,6 +97,7 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     from panoptes.sim.tasks import get_task
 
     default_gl()  # before the policy's kinematics import mujoco
+    threads.configure(why="evaluation")  # the free cores, unless chosen already
 
     scenario = get_scenario(cfg.scenario)
     policy, variant, blink, trained_for = resolve_policy(spec, cfg)

@@ -12,6 +12,7 @@ from typing import Any
 
 import yaml
 
+from panoptes import threads
 from panoptes.config import ExperimentConfig
 from panoptes.robot.registry import get_robot
 
@@ -138,6 +139,7 @@ def train(
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
+    threads.configure(why="training")  # the free cores, unless --threads / OMP_NUM_THREADS chose
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     robot = get_robot(cfg.robot)
     resume_from = resuming.checkpoints(resuming.check_run_dir(Path(resume)))[0] if resume else None
