@@ -8,9 +8,9 @@ import sys
 
 import yaml
 
+from panoptes import threads
 from panoptes.errors import ConfigError
 from panoptes.signals import exit_code, signal_name
-from panoptes import threads
 
 
 def register(subparsers) -> None:

@@ -50,8 +50,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from panoptes.config import FeaturePrecision
 from panoptes import threads
+from panoptes.config import FeaturePrecision
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from panoptes import threads
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
-from panoptes import threads
 from panoptes.runtime.faults import FaultyFrameSource
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
