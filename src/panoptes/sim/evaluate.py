@@ -13,6 +13,7 @@ rows: ``expert`` (the scripted expert with privileged state, the upper bound) an
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,6 +45,8 @@ class EvalConfig:
     sheets: bool = True
     sheet_every_s: float = 1.0
     sheet_size: int = 160
+    videos: bool = True  # an H.264 mosaic video per episode (viz/), logged with the run
+    progress: bool = True  # one line per episode on stderr, with the running score
     mlflow_uri: str | None = None
     experiment: str = "panoptes-eval"
     variant: str | None = None  # the row label in reports; default from the checkpoint's config
@@ -66,6 +69,8 @@ class EpisodeResult:
     success: bool
     seconds: float
     sheet: str | None = None
+    video: str | None = None
+    video_s: float = 0.0  # what the video cost: top-down renders, drawing, encoding
     stats: dict[str, Any] = field(default_factory=dict)
 
 
@@ -101,16 +106,22 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     out = Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
     out.mkdir(parents=True, exist_ok=True)
     episodes = []
+    view = _top_down_view(env, cfg)
     try:
         for k in range(cfg.episodes):
             seed = cfg.seed + k
             sheet = out / f"episode{k:03d}_seed{seed}.png" if cfg.sheets else None
+            video = out / f"episode{k:03d}_seed{seed}.mp4" if cfg.videos else None
             if policy == EXPERT:
-                ep = _expert_episode(env, seed, cfg, sheet)
+                ep = _expert_episode(env, seed, cfg, sheet, (video, view))
             else:
-                ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet)
+                ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet, (video, view))
             episodes.append(ep)
+            if cfg.progress:
+                print_progress(k, cfg.episodes, ep, episodes, f"{cfg.task}/{cfg.scenario}/{variant}")
     finally:
+        if view is not None:
+            view.close()
         env.close()
     scores = np.array([e.score for e in episodes])
     result = {
@@ -133,8 +144,39 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     return result
 
 
-def _policy_episode(env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: str, scenario, sheet) -> EpisodeResult:
+def print_progress(k: int, n: int, ep: EpisodeResult, done: list[EpisodeResult], what: str) -> None:
+    running = float(np.mean([e.score for e in done]))
+    video = f", video {ep.video_s:.1f} s" if ep.video else ""
+    print(f"[{what}] episode {k + 1}/{n} seed {ep.seed}: score {ep.score:.2f}, running mean {running:.3f} "
+          f"({ep.seconds:.1f} s{video})", file=sys.stderr, flush=True)  # fmt: skip
+
+
+def _top_down_view(env: SimRobot, cfg: EvalConfig):
+    if not cfg.videos:
+        return None
+    from panoptes.sim.episode_video import top_down_view
+
+    return top_down_view(env)
+
+
+def _open_video(env: SimRobot, target):
+    path, view = target if target is not None else (None, None)
+    if path is None:
+        return None
+    from panoptes.sim.episode_video import SimEpisodeVideo
+
+    return SimEpisodeVideo(env, path, view, title=f"{env.task.name} seed {env.seed}")
+
+
+def _close_video(video) -> tuple[str | None, float]:
+    return (None, 0.0) if video is None else (str(video.close()), video.seconds)
+
+
+def _policy_episode(
+    env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: str, scenario, sheet, video_target=None
+) -> EpisodeResult:
     env.reset(seed)
+    video = _open_video(env, video_target)
     frames = FaultyFrameSource(env, scenario.faults_for(seed))
     assembler = ObservationAssembler(
         frames, env, policy.camera_names, policy.T_o, env.clock, blink_mode=blink, max_frame_age_s=cfg.max_frame_age_s
@@ -151,15 +193,21 @@ def _policy_episode(env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: st
         if sheet is not None and env.data.time >= next_picture[0]:
             pictures.append((float(env.data.time), env.view(SHEET_CAMERA, cfg.sheet_size)))
             next_picture[0] += cfg.sheet_every_s
-        return env.score().score >= 1.0
+        running = env.score().score
+        if video is not None and assembler.history:
+            video.observe(assembler.history[-1], policy.camera_names, running)
+        return running >= 1.0
 
     start = time.perf_counter()
-    stats = runner.run(env.task.episode_seconds, stop=stop)
+    try:
+        stats = runner.run(env.task.episode_seconds, stop=stop)
+    finally:
+        video_file, video_s = _close_video(video)
     score = env.score()
     _finish_sheet(env, sheet, pictures, score.score, cfg)
     return EpisodeResult(
         seed=seed, score=score.score, success=score.success, seconds=time.perf_counter() - start,
-        sheet=str(sheet) if sheet else None,
+        sheet=str(sheet) if sheet else None, video=video_file, video_s=video_s,
         stats={"chunks": stats.chunks, "ticks": stats.ticks, "skipped_actions": stats.skipped_actions,
                "velocity_limited": stats.velocity_limited, "dropped": frames.stats.dropped,
                "delayed": frames.stats.delayed, "camera_steps": frames.stats.steps,
@@ -168,23 +216,31 @@ def _policy_episode(env: SimRobot, policy, seed: int, cfg: EvalConfig, blink: st
     )  # fmt: skip
 
 
-def _expert_episode(env: SimRobot, seed: int, cfg: EvalConfig, sheet) -> EpisodeResult:
+def _expert_episode(env: SimRobot, seed: int, cfg: EvalConfig, sheet, video_target=None) -> EpisodeResult:
     from panoptes.sim.collect import run_expert_episode
 
     pictures: list[tuple[float, np.ndarray]] = []
     next_picture = [0.0]
+    video = [None]
 
-    def on_step(_record) -> None:
+    def on_step(record) -> None:
         if sheet is not None and env.data.time >= next_picture[0]:
             pictures.append((float(env.data.time), env.view(SHEET_CAMERA, cfg.sheet_size)))
             next_picture[0] += cfg.sheet_every_s
+        if video_target is not None and video_target[0] is not None:
+            if video[0] is None:  # opened after the reset, which sets the seed it is titled with
+                video[0] = _open_video(env, video_target)
+            video[0].record(record, env.score().score)
 
     start = time.perf_counter()
-    run_expert_episode(env, seed, record=on_step, episode_id="expert")
+    try:
+        run_expert_episode(env, seed, record=on_step, episode_id="expert")
+    finally:
+        video_file, video_s = _close_video(video[0])
     score = env.score()
     _finish_sheet(env, sheet, pictures, score.score, cfg)
     return EpisodeResult(seed=seed, score=score.score, success=score.success, seconds=time.perf_counter() - start,
-                         sheet=str(sheet) if sheet else None)  # fmt: skip
+                         sheet=str(sheet) if sheet else None, video=video_file, video_s=video_s)  # fmt: skip
 
 
 def _finish_sheet(env: SimRobot, sheet, pictures, score: float, cfg: EvalConfig) -> None:

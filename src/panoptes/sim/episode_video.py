@@ -1,0 +1,161 @@
+"""The mosaic video of one simulated evaluation episode (``panoptes sim eval``).
+
+What the policy saw, step by step: the observation assembler's newest step (its images and which
+cameras it masked), the target the runner sent and the joints it measured, the top-down view (rendered
+for people, at the panel's size, by a renderer of its own) and the task's running score.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from panoptes.data.schema import StepRecord
+from panoptes.runtime.observer import ObservationStep
+from panoptes.sim.env import SimRobot
+from panoptes.viz.episode import EpisodeVideo
+from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer, masked_from_images
+
+TILE = 64
+
+
+class TopDownView:
+    """The external camera rendered for people, at its own size, by a renderer kept for a whole
+    evaluation (making a GL context costs more than a second on a CPU)."""
+
+    def __init__(self, env: SimRobot, side: int) -> None:
+        from panoptes.sim.render import MultiCameraRenderer
+
+        external = [c.name for c in env.robot.external_cameras]
+        if not external:
+            raise ValueError(f"robot {env.robot.name!r} has no external camera to show from above")
+        self.camera = external[0]
+        self.env = env
+        self.seconds = 0.0
+        self._renderer = MultiCameraRenderer(env.model, [self.camera], side, side)
+
+    def render(self) -> np.ndarray:
+        start = time.perf_counter()
+        image = self._renderer.render(self.env.data)[0]
+        self.seconds += time.perf_counter() - start
+        return image
+
+    def close(self) -> None:
+        self._renderer.close()
+
+
+def top_down_view(env: SimRobot, tile: int = TILE, scale: float = 0.5) -> TopDownView | None:
+    """A view for ``SimEpisodeVideo``, rendered at ``scale`` of the mosaic panel and scaled up there: on
+    Mesa's CPU driver a render costs about 0.3 us per pixel, so a full-size view every step would cost
+    more than the episode's own cameras."""
+    if not env.robot.external_cameras:
+        return None
+    side = MosaicRenderer(env.robot, tile=tile).layout.tile(env.robot.external_cameras[0].name).size
+    return TopDownView(env, max(32, int(side * scale)))
+
+
+class SimEpisodeVideo:
+    def __init__(
+        self, env: SimRobot, path: str | Path, view: TopDownView | None = None, *, title: str = "", tile: int = TILE
+    ) -> None:
+        self.env = env
+        self.title = title
+        self.video = EpisodeVideo(
+            path, env.robot, fps=env.config.obs_hz, duration_s=env.task.episode_seconds, tile=tile
+        )
+        self.view = view
+        self._last_time: float | None = None
+        self._view_s0 = view.seconds if view is not None else 0.0
+
+    def _view(self, cameras: Sequence[str]) -> np.ndarray | None:
+        if self.view is None or self.view.camera in cameras:
+            return None  # the policy observes it: the mosaic shows what it got
+        return self.view.render()
+
+    def observe(self, step: ObservationStep, cameras: Sequence[str], score: float) -> None:
+        """Add the assembler's newest step once (call it every control tick; repeats are ignored)."""
+        if step.time == self._last_time:
+            return
+        self._last_time = step.time
+        self.video.add(
+            MosaicFrame(
+                time=step.time, cameras=list(cameras), images=step.images,
+                masked=masked_from_images(step.images, step.camera_valid), joints=step.joints,
+                target=self.env.target, top_down=self._view(cameras), score=score, title=self.title,
+            )
+        )  # fmt: skip
+
+    def record(self, record: StepRecord, score: float) -> None:
+        """Add one expert step (its recorded frames, if it rendered any, and its action)."""
+        frames = record.frames
+        images = np.stack([f.image for f in frames]) if frames else np.zeros((0, 1, 1, 3), np.uint8)
+        self.video.add(
+            MosaicFrame(
+                time=record.timestamp, cameras=[f.camera for f in frames], images=images,
+                masked=np.array([not f.valid for f in frames], bool), joints=record.joints, target=record.action,
+                top_down=self._view([f.camera for f in frames]), score=score, title=self.title,
+            )
+        )  # fmt: skip
+
+    def close(self) -> Path:
+        return self.video.close()
+
+    @property
+    def seconds(self) -> float:
+        """Drawing and encoding (on the video's thread) plus this episode's top-down renders."""
+        view_s = self.view.seconds - self._view_s0 if self.view is not None else 0.0
+        return self.video.seconds + view_s
+
+
+def expert_still(out: str | Path, *, task: str = "sweep-easy", seed: int = 3, at_s: float = 6.0, size: int = 96,
+                 dropout_p: float = 0.1) -> Path:  # fmt: skip
+    """The README's still: the mosaic of a scripted-expert episode at ``at_s`` seconds, with every body
+    camera rendered and camera dropout injected by the runtime's fault injector (so masks show)."""
+    import cv2
+
+    from panoptes.runtime.faults import FaultConfig, FaultyFrameSource
+    from panoptes.sim.backend import default_gl
+    from panoptes.sim.collect import run_expert_episode
+    from panoptes.sim.env import SimConfig
+    from panoptes.sim.tasks import get_task
+
+    default_gl()
+    env = SimRobot(get_task(task), SimConfig(width=size, height=size))
+    cams = [c.name for c in env.robot.body_cameras]
+    view = top_down_view(env)
+    faulty = FaultyFrameSource(env, FaultConfig(dropout_p=dropout_p, seed=seed))
+    video = EpisodeVideo(Path(out).with_suffix(".mp4"), env.robot, fps=env.config.obs_hz,
+                         duration_s=env.task.episode_seconds, background=False)  # fmt: skip
+    still: list[np.ndarray] = []
+
+    def on_step(record: StepRecord) -> None:
+        frames = {f.camera: f for f in faulty.latest_frames()}
+        video.add(
+            MosaicFrame(
+                time=record.timestamp, cameras=cams, images=np.stack([frames[c].image for c in cams]),
+                masked=np.array([not frames[c].valid for c in cams]), joints=record.joints, target=record.action,
+                top_down=view.render(), score=env.score().score, title=f"{task} seed {seed} (expert, camera dropout)",
+            )
+        )  # fmt: skip
+        if not still and record.timestamp >= at_s:
+            still.append(video.last.copy())
+
+    try:
+        run_expert_episode(env, seed, record=on_step, episode_id="still")
+    finally:
+        video.close()
+        view.close()
+        env.close()
+    image = still[0] if still else video.last
+    if not cv2.imwrite(str(out), np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise OSError(f"could not write {out}")
+    return Path(out)
+
+
+if __name__ == "__main__":  # python -m panoptes.sim.episode_video docs/mosaic.png
+    import sys
+
+    print(expert_still(sys.argv[1] if len(sys.argv) > 1 else "mosaic.png"))
