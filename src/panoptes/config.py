@@ -207,6 +207,29 @@ class TrackingConfig:
 
 
 @dataclass(kw_only=True)
+class ClosedLoopConfig:
+    """Closed-loop evaluation in the simulator between epochs (training/callbacks.py, ClosedLoopEval):
+    a few seeded episodes per scenario every ``every_n_epochs`` epochs and after the last one; logs
+    ``eval/score/<scenario>`` and keeps ``best-closed-loop.ckpt`` beside ``last.ckpt``."""
+
+    enabled: bool = False
+    every_n_epochs: int = 5
+    episodes: int = 2
+    scenarios: tuple[str, ...] = ("nominal",)
+    task: str | None = None  # the simulator task; default the experiment's task
+    seed: int = 200_000  # episode k uses seed + k: apart from collection's and `sim eval`'s seeds
+    size: int = 96  # render side in pixels
+    task_overrides: dict[str, Any] = field(default_factory=dict)  # task options, e.g. {episode_seconds: 10}
+
+    def __post_init__(self) -> None:
+        if self.every_n_epochs < 1 or self.episodes < 1 or not self.scenarios:
+            raise ValueError(
+                f"closed_loop needs every_n_epochs >= 1, episodes >= 1 and at least one scenario, got "
+                f"every_n_epochs={self.every_n_epochs}, episodes={self.episodes}, scenarios={self.scenarios}"
+            )
+
+
+@dataclass(kw_only=True)
 class ExperimentConfig:
     name: str
     task: str = "sweep"
@@ -224,6 +247,7 @@ class ExperimentConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return to_plain(self)

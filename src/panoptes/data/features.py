@@ -54,6 +54,7 @@ import torch
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest
+from panoptes.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -180,11 +181,14 @@ def build_feature_cache(
     for entry, src in zip(manifest["episodes"], episode_sources(root, manifest)):
         wanted[f"{src.episode_id}-{content_key(entry, src.path)}"] = src
     _remove_stale(cfg_dir, set(wanted), cache)
+    todo = sum(s.length for n, s in wanted.items() if not (cfg_dir / n / "episode.json").exists())
+    progress = Progress(todo, f"feature cache ({getattr(encoder, 'name', 'encoder')})", "steps") if todo else None
     for name, src in wanted.items():
         final = cfg_dir / name
         if not (final / "episode.json").exists():
             _build_episode(src, final, encoder, settings, jitter, image_hw, cache.stats)
             cache.built.append(src.episode_id)
+            progress.update(src.length)
         else:
             cache.reused.append(src.episode_id)
         info = json.loads((final / "episode.json").read_text())
@@ -197,6 +201,8 @@ def build_feature_cache(
                 errors=tuple(info["errors"]),
             )
         )
+    if progress is not None:
+        progress.close()
     if cache.built:
         log.info("feature cache %s: built %d episode(s), reused %d", cfg_dir, len(cache.built), len(cache.reused))
     return cache

@@ -115,6 +115,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
     from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 
     from panoptes.data.datamodule import DemoDataModule
+    from panoptes.training.callbacks import panoptes_callbacks
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
@@ -131,7 +132,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
 
     logger = mlflow_logger(cfg, run_dir, tags) if cfg.tracking.enabled else False
     ckpt_cb = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1)
-    cbs: list = [ckpt_cb, *(callbacks or [])]
+    cbs: list = [ckpt_cb, *(callbacks or []), *panoptes_callbacks(cfg, run_dir)]
     if cfg.ema.enabled:
         cbs.append(PowerEMA(power=cfg.ema.power, max_decay=cfg.ema.max_decay))
     if cfg.train.progress_bar:
@@ -166,7 +167,9 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
             del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
     seconds = time.perf_counter() - t0
     checkpoint = Path(ckpt_cb.best_model_path or ckpt_cb.last_model_path or run_dir / "checkpoints" / "last.ckpt")
-    if not checkpoint.exists():  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
+    if (
+        not checkpoint.exists()
+    ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
         trainer.save_checkpoint(checkpoint)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
