@@ -167,9 +167,7 @@ def train(cfg: ExperimentConfig, *, tags: dict[str, str] | None = None, callback
             del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
     seconds = time.perf_counter() - t0
     checkpoint = Path(ckpt_cb.best_model_path or ckpt_cb.last_model_path or run_dir / "checkpoints" / "last.ckpt")
-    if (
-        not checkpoint.exists()
-    ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
+    if not checkpoint.exists():  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
         trainer.save_checkpoint(checkpoint)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
