@@ -54,6 +54,16 @@ lint: $(STAMP) ## ruff lint and format check
 	$(VENV)/bin/ruff check src tests hardware_drivers plugins
 	$(VENV)/bin/ruff format --check src tests hardware_drivers plugins
 
+.PHONY: browser-deps
+browser-deps: ## Install Debian's headless Chromium (apt) for the report page's browser test and make demo's check
+	@dpkg -s chromium >/dev/null 2>&1 || { \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] && echo "" || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium; }
+
+.PHONY: test-browser
+test-browser: $(STAMP) browser-deps ## Open the HTML report in headless Chromium: screenshot, table, videos
+	$(PY) -m pytest -q -m browser
+
 .PHONY: demo
 demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, evaluate, report
 	$(PY) -m panoptes.demo

@@ -10,6 +10,8 @@ def register(subparsers) -> None:
     p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
     p.add_argument("--experiment", default="panoptes-eval")
     p.add_argument("--out", default="outputs/report")
+    p.add_argument("--html", default=None, metavar="OUT.html", help="also write one self-contained HTML page here")
+    p.add_argument("--mlflow-ui", default="http://127.0.0.1:5000", help="MLflow UI address the page's run links use")
     p.set_defaults(func=_report)
 
 
@@ -19,4 +21,8 @@ def _report(args: argparse.Namespace) -> int:
     written = write_report(args.mlflow_uri, args.experiment, args.out)
     for what, path in written.items():
         print(f"{what}: {path}")
+    if args.html:
+        from panoptes.report.html import write_html
+
+        print(f"html: {write_html(args.mlflow_uri, args.experiment, args.html, ui=args.mlflow_ui)}")
     return 0

@@ -1,0 +1,199 @@
+"""``panoptes report --html OUT``: the results as one self-contained page, viewable offline.
+
+Per task: the results table (mean score with a 95 % two-level bootstrap interval over seeds and
+episodes per cell, and each variant's paired difference from ``whole_body`` on the same episode seeds),
+the bar chart, and per variant its best and its worst episode as embedded H.264 videos, each linked to
+its MLflow run. Everything (chart, videos, style) is inlined as data: nothing is fetched when the page
+opens. A small inline script counts the videos the browser could decode and says so at the bottom.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from panoptes.report.bootstrap import Interval, bootstrap_ci, paired_difference
+from panoptes.report.render import REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, bar_chart
+from panoptes.report.results import EvalRun, read_runs
+
+BASELINE = "whole_body"
+
+
+@dataclass(kw_only=True)
+class RunEpisodes:
+    run: EvalRun
+    experiment_id: str
+    seeds: list[int]  # episode seeds, in episode order
+    scores: list[float]
+    videos: dict[int, str] = field(default_factory=dict)  # episode index -> artifact path
+
+
+def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
+    """Each run's episode scores (metric ``episode_score`` by step), episode seeds and logged videos."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    out = []
+    for r in runs:
+        info = client.get_run(r.run_id)
+        history = sorted(client.get_metric_history(r.run_id, "episode_score"), key=lambda m: m.step)
+        first = int(info.data.params.get("seed", 0))
+        videos = {}
+        for a in client.list_artifacts(r.run_id):
+            if a.path.endswith(".mp4") and a.path.startswith("episode"):
+                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path
+        out.append(
+            RunEpisodes(
+                run=r,
+                experiment_id=info.info.experiment_id,
+                seeds=[first + m.step for m in history],
+                scores=[float(m.value) for m in history],
+                videos=videos,
+            )  # fmt: skip
+        )
+    return out
+
+
+def _data_uri(path: Path, mime: str) -> str:
+    return f"data:{mime};base64," + base64.b64encode(Path(path).read_bytes()).decode("ascii")
+
+
+def _run_link(ui: str | None, ep: RunEpisodes, text: str) -> str:
+    if not ui:
+        return html.escape(text)
+    url = f"{ui.rstrip('/')}/#/experiments/{ep.experiment_id}/runs/{ep.run.run_id}"
+    return f'<a href="{html.escape(url)}">{html.escape(text)}</a>'
+
+
+def _fmt(iv: Interval) -> str:
+    return f"{100 * iv.mean:.1f} <span class=ci>[{100 * iv.low:.1f}, {100 * iv.high:.1f}]</span>"
+
+
+def _cell(eps: list[RunEpisodes], base: list[RunEpisodes] | None, ui: str | None) -> str:
+    if not eps:
+        return "<td>–</td>"
+    iv = bootstrap_ci([e.scores or [e.run.score] for e in eps])
+    parts = [_fmt(iv), f"<div class=n>{iv.n_runs} run(s), {iv.n_episodes} episodes</div>"]
+    if base is not None:
+        diff = paired_difference(_by_seed(eps), _by_seed(base))
+        if diff is not None:
+            sign = "+" if diff.mean >= 0 else ""
+            parts.append(f"<div class=diff>Δ vs {BASELINE}: {sign}{100 * diff.mean:.1f} "
+                         f"<span class=ci>[{100 * diff.low:.1f}, {100 * diff.high:.1f}]</span> "
+                         f"({diff.n_episodes} paired seeds)</div>")  # fmt: skip
+    links = " ".join(_run_link(ui, e, f"run {i + 1}") for i, e in enumerate(eps))
+    parts.append(f"<div class=runs>{links}</div>")
+    return "<td>" + "".join(parts) + "</td>"
+
+
+def _by_seed(eps: list[RunEpisodes]) -> dict[int, list[float]]:
+    out: dict[int, list[float]] = {}
+    for e in eps:
+        for s, v in zip(e.seeds, e.scores):
+            out.setdefault(s, []).append(v)
+    return out
+
+
+def _videos(variant: str, eps: list[RunEpisodes], uri: str, ui: str | None, tmp: Path) -> str:
+    import mlflow
+
+    candidates = [(v, k, e) for e in eps for k, v in enumerate(e.scores) if k in e.videos]
+    if not candidates:
+        return f"<p class=novideo>{html.escape(variant)}: no episode videos were logged with its runs.</p>"
+    best = max(candidates, key=lambda c: c[0])
+    worst = min(reversed(candidates), key=lambda c: c[0])  # on a tie, another episode than the best
+    shown = [("best", best)] + ([("worst", worst)] if worst is not best else [])
+    figures = []
+    for label, (score, k, e) in shown:
+        local = mlflow.artifacts.download_artifacts(run_id=e.run.run_id, artifact_path=e.videos[k], dst_path=str(tmp),
+                                                    tracking_uri=uri)  # fmt: skip
+        caption = (f"{label}: {e.run.scenario}, episode seed {e.seeds[k]}, score {score:.2f} — "
+                   + _run_link(ui, e, "MLflow run"))  # fmt: skip
+        figures.append(
+            f'<figure><video controls muted loop playsinline preload="metadata" '
+            f'src="{_data_uri(Path(local), "video/mp4")}"></video><figcaption>{caption}</figcaption></figure>'
+        )
+    return f"<div class=variant><h3>{html.escape(variant)}</h3>{''.join(figures)}</div>"
+
+
+STYLE = """
+body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1400px}
+table{border-collapse:collapse;margin:12px 0}th,td{border:1px solid #ccc;padding:6px 10px;vertical-align:top}
+th{background:#f3f3f3}.ci{color:#666;font-size:90%}.n,.runs,.diff{font-size:80%;color:#555}
+.diff{color:#0a5}.variant{display:inline-block;vertical-align:top;margin:0 16px 16px 0}
+figure{display:inline-block;margin:0 12px 8px 0}video{max-width:640px;display:block}
+figcaption{font-size:85%;color:#444}#status{margin-top:24px;color:#666;font-size:85%}
+"""
+
+SCRIPT = """
+window.addEventListener('load',function(){var v=document.querySelectorAll('video'),ok=0,done=0;
+function fin(){document.getElementById('status').textContent=ok+' of '+v.length+' videos decodable in this browser';
+document.body.setAttribute('data-videos-ok',ok);}
+if(!v.length){fin();return;}
+v.forEach(function(e){function step(good){if(good)ok++;done++;if(done==v.length)fin();}
+if(e.readyState>=1){step(e.videoWidth>0);}else{e.addEventListener('loadedmetadata',function(){step(e.videoWidth>0)});
+e.addEventListener('error',function(){step(false)});}});});
+"""
+
+
+def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "http://127.0.0.1:5000") -> Path:
+    """Write the page to ``out`` and return its path. ``ui``: the MLflow UI the run links point to."""
+    runs = read_runs(uri, experiment)
+    if not runs:
+        raise LookupError(f"no evaluation runs (tag panoptes.kind=eval) in experiment {experiment!r} at {uri}")
+    episodes = read_episodes(uri, runs)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    body = [f"<h1>Simulation results</h1><p>MLflow store <code>{html.escape(uri)}</code>, experiment "
+            f"<code>{html.escape(experiment)}</code>; written {time.strftime('%Y-%m-%d %H:%M')}. Scores in %: mean "
+            "of the runs' mean episode scores, with a 95 % bootstrap interval (runs resampled, then episodes "
+            "within each run).</p>"]  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in sorted({r.task for r in runs}):
+            eps = [e for e in episodes if e.run.task == task]
+            variants = _order([e.run.variant for e in eps], REFERENCE_FIRST, REFERENCE_LAST)
+            scenarios = _order([e.run.scenario for e in eps], known=SCENARIO_ORDER)
+            body.append(f"<h2>{html.escape(task)}</h2>")
+            rows = ["<tr><th>variant</th>" + "".join(f"<th>{html.escape(s)}</th>" for s in scenarios) + "</tr>"]
+            for v in variants:
+                cells = []
+                for s in scenarios:
+                    mine = [e for e in eps if e.run.variant == v and e.run.scenario == s]
+                    base = [e for e in eps if e.run.variant == BASELINE and e.run.scenario == s]
+                    cells.append(_cell(mine, base if base and v != BASELINE else None, ui))
+                rows.append(f"<tr><th>{html.escape(v)}</th>{''.join(cells)}</tr>")
+            body.append(f'<table class=results data-task="{html.escape(task)}">{"".join(rows)}</table>')
+            png = bar_chart(runs, Path(tmp) / f"{task}.png", task)
+            body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{_data_uri(png, "image/png")}">')
+            body.append("<h3>Best and worst episode of each variant</h3>")
+            for v in variants:
+                body.append(_videos(v, [e for e in eps if e.run.variant == v], uri, ui, Path(tmp)))
+    page = (f"<!doctype html><html><head><meta charset=utf-8><title>panoptes results</title><style>{STYLE}</style>"
+            f"</head><body>{''.join(body)}<p id=status>videos not checked (scripts off)</p>"
+            f"<script>{SCRIPT}</script></body></html>")  # fmt: skip
+    out.write_text(page, encoding="utf-8")
+    return out
+
+
+def browser_check(page: str | Path, screenshot: str | Path, chromium: str = "chromium") -> dict:
+    """Open the page in headless Chromium: take a screenshot and count the videos it could decode.
+    -> {"screenshot": path, "videos": in the page, "videos_ok": decodable, "dom": the rendered DOM}."""
+    import re
+    import shutil
+    import subprocess
+
+    exe = shutil.which(chromium)
+    if exe is None:
+        raise FileNotFoundError(f"{chromium!r} is not installed: run `make browser-deps` (Debian's chromium package)")
+    url = Path(page).resolve().as_uri()
+    common = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=8000"]
+    subprocess.run([*common, f"--screenshot={Path(screenshot).resolve()}", "--window-size=1400,1800", url],
+                   check=True, capture_output=True, timeout=120)  # fmt: skip
+    dom = subprocess.run([*common, "--dump-dom", url], check=True, capture_output=True, text=True, timeout=120).stdout
+    ok = re.search(r'data-videos-ok="(\d+)"', dom)
+    return {"screenshot": Path(screenshot), "videos": dom.count("<video"), "videos_ok": int(ok.group(1)) if ok else 0,
+            "dom": dom}  # fmt: skip
