@@ -23,6 +23,9 @@ EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cp
 # on 6 seeds at 0.04 rad (1.00 at 0.03, 0.81 at 0.05): a policy's errors of a few hundredths of a radian
 # at joints 0 and 2 lift the flat body, and demonstrations without such states never show the way back.
 DEMO_ACTION_NOISE = 0.04
+# Closed-loop evaluation while training (training/callbacks.py): 2 seeded nominal episodes after epochs 15,
+# 30 and 45; the final evaluation then uses the checkpoint that scored best (ties: the later one).
+CLOSED_LOOP = ["closed_loop.enabled=true", "closed_loop.every_n_epochs=15", "closed_loop.episodes=2"]
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -89,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_experiment(
         args.experiment,
         [f"task={args.task}", f"data.path={args.data}", f"tracking.uri={args.mlflow_uri}",
-         "tracking.experiment=panoptes-demo", *args.overrides],
+         "tracking.experiment=panoptes-demo", *CLOSED_LOOP, *args.overrides],
     )  # fmt: skip
     result = train(cfg)
     timings["train_s"] = time.perf_counter() - t
@@ -97,10 +100,13 @@ def main(argv: list[str] | None = None) -> int:
         f"checkpoint: {result.checkpoint}  ({result.steps} steps, {result.metrics.get('train/steps_per_s', 0):.2f} steps/s)"
     )
 
-    t = stage("3/3 evaluate closed-loop: policy, expert (upper bound), do-nothing (lower bound)")
+    best = result.checkpoint.parent / "best-closed-loop.ckpt"
+    evaluated = best if best.exists() else result.checkpoint
+    policy_label = f"{cfg.name} ({evaluated.stem})"
+    t = stage(f"3/3 evaluate closed-loop: policy ({evaluated.name}), expert (upper bound), do-nothing (lower bound)")
     rows = []
     for scenario in args.scenarios:
-        for spec, label in ((str(result.checkpoint), cfg.name), (EXPERT, EXPERT), (DO_NOTHING, DO_NOTHING)):
+        for spec, label in ((str(evaluated), policy_label), (EXPERT, EXPERT), (DO_NOTHING, DO_NOTHING)):
             r = evaluate(
                 spec,
                 EvalConfig(task=args.task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
@@ -118,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "timings": timings,
         "checkpoint": str(result.checkpoint),
+        "evaluated_checkpoint": str(evaluated),
         "mlflow": {
             "uri": args.mlflow_uri,
             "train_run": result.mlflow_run_id,
@@ -135,10 +142,26 @@ def main(argv: list[str] | None = None) -> int:
         f"MLflow:       {args.mlflow_uri}, experiments 'panoptes-demo' (training run {result.mlflow_run_id}) and 'panoptes-demo-eval'"
     )
     print("              look at them with: make mlflow-ui   (http://127.0.0.1:5000)")
-    print(f"contact sheets and result JSON: {Path(args.out) / 'eval'}")
+    print(f"videos, contact sheets and result JSON: {Path(args.out) / 'eval'}")
     print(f"summary:      {out / 'summary.json'}")
     print("wall time:    " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()))
+    print(f"report page:  {write_page(args.mlflow_uri, out)}")
     return 0
+
+
+def write_page(uri: str, out: Path) -> Path:
+    """The HTML report of the demo's evaluations; opened in headless Chromium when it is installed."""
+    import shutil
+
+    from panoptes.report.html import browser_check, write_html
+
+    page = write_html(uri, "panoptes-demo-eval", out / "report.html")
+    if shutil.which("chromium"):
+        seen = browser_check(page, out / "report.png")
+        print(
+            f"chromium:     {seen['videos_ok']} of {seen['videos']} videos decodable; screenshot {seen['screenshot']}"
+        )
+    return page.resolve()
 
 
 def print_table(rows: list[dict], scenarios: list[str]) -> None:
