@@ -149,4 +149,7 @@ def test_data_view_writes_the_demo_video(tmp_path, capsys):
     with pytest.raises(IndexError, match="holds 2 episode"):
         bad.func(bad)
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["n_episodes"] == 2
+    from panoptes.viz.episode import demo_video
+
+    by_id = demo_video(root, manifest["episodes"][0]["id"], tmp_path / "by_id.mp4", robot)  # a recorder's handle
+    assert by_id.frames == 6

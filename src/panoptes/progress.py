@@ -35,6 +35,9 @@ class Progress:
             from tqdm import tqdm
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, file=self.stream, dynamic_ncols=True)
+        else:  # a log file: say at once that the work has started
+            self.stream.write(self.line(self._start) + "\n")
+            self.stream.flush()
 
     def update(self, n: int = 1) -> None:
         self.done += n

@@ -155,7 +155,40 @@ def expert_still(out: str | Path, *, task: str = "sweep-easy", seed: int = 3, at
     return Path(out)
 
 
-if __name__ == "__main__":  # python -m panoptes.sim.episode_video docs/mosaic.png
+def video_cost(*, task: str = "sweep-easy", episodes: int = 2, size: int = 96, out: str = "outputs/video-cost") -> dict:
+    """What the videos add to ``sim eval``: the same episodes (a hold-still policy on every body camera,
+    the cheapest policy, so the fraction is an upper bound) with videos off and on, interleaved so a
+    change in machine load hits both. -> per-episode wall seconds and the fraction the video adds."""
+    import os
+
+    from panoptes.robot.registry import get_robot
+    from panoptes.runtime.runner import HoldPolicy
+    from panoptes.sim.evaluate import EvalConfig, evaluate
+
+    cams = [c.name for c in get_robot("robopanoptes").body_cameras]
+    seconds: dict[bool, list[float]] = {False: [], True: []}
+    video_s: list[float] = []
+    for k in range(episodes):
+        for videos in (False, True):
+            cfg = EvalConfig(task=task, episodes=1, seed=100_000 + k, width=size, height=size, out_dir=out,
+                             videos=videos, progress=False, variant=f"hold-videos-{'on' if videos else 'off'}")  # fmt: skip
+            ep = evaluate(HoldPolicy(camera_names=cams), cfg)["episodes"][0]
+            seconds[videos].append(ep["seconds"])
+            if videos:
+                video_s.append(ep["video_s"])
+    off, on = float(np.mean(seconds[False])), float(np.mean(seconds[True]))
+    return {"task": task, "episodes": episodes, "episode_s_videos_off": seconds[False],
+            "episode_s_videos_on": seconds[True], "added_s_per_episode": on - off, "added_fraction": (on - off) / off,
+            "video_work_s_per_episode": float(np.mean(video_s)), "loadavg": os.getloadavg()}  # fmt: skip
+
+
+if __name__ == "__main__":  # python -m panoptes.sim.episode_video still docs/mosaic.png | cost
+    import json
     import sys
 
-    print(expert_still(sys.argv[1] if len(sys.argv) > 1 else "mosaic.png"))
+    if sys.argv[1:2] == ["cost"]:
+        print(json.dumps(video_cost(episodes=int(sys.argv[2]) if len(sys.argv) > 2 else 2), indent=1))
+    elif sys.argv[1:2] == ["still"]:
+        print(expert_still(sys.argv[2] if len(sys.argv) > 2 else "mosaic.png"))
+    else:
+        raise SystemExit("usage: python -m panoptes.sim.episode_video still OUT.png | cost [EPISODES]")

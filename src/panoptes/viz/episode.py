@@ -98,13 +98,18 @@ class EpisodeVideo:
         self.close()
 
 
-def demo_frames(root: str | Path, episode: int, robot: RobotDescription):
+def demo_frames(root: str | Path, episode: int | str, robot: RobotDescription):
     """Yield (MosaicFrame, episode id, length) for each recorded step of episode ``episode`` (its
     position in the manifest) of the dataset at ``root``: the recorded images and valid flags, the
     follower's joints and the leader's action as the target."""
     from panoptes.data.reader import episode_sources, iter_step_chunks
 
     sources = episode_sources(root)
+    if isinstance(episode, str):  # an episode id (what a recorder hands back)
+        ids = [s.episode_id for s in sources]
+        if episode not in ids:
+            raise KeyError(f"{root} has no episode {episode!r}; it holds {ids}")
+        episode = ids.index(episode)
     if not 0 <= episode < len(sources):
         raise IndexError(
             f"{root} holds {len(sources)} episode(s) (0..{len(sources) - 1}); there is no episode {episode}"
@@ -131,7 +136,7 @@ def demo_frames(root: str | Path, episode: int, robot: RobotDescription):
 
 
 def demo_video(
-    root: str | Path, episode: int, out: str | Path, robot: RobotDescription, fps: float | None = None
+    root: str | Path, episode: int | str, out: str | Path, robot: RobotDescription, fps: float | None = None
 ) -> EpisodeVideo:
     """Write the mosaic video of one demonstration; returns the closed ``EpisodeVideo``."""
     from panoptes.data.writer import read_manifest
