@@ -136,6 +136,7 @@ def train(
     from panoptes.policy.augment import CacheJitter
     from panoptes.training import resume as resuming
     from panoptes.training import tracking
+    from panoptes.training.callbacks import panoptes_callbacks
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
@@ -162,7 +163,7 @@ def train(
         logger = mlflow_logger(cfg, run_dir, {**(tags or {}), **tracking.owner_tags()}, run_id=run_id)
     ckpt_cb = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1)
     safe_cb = resuming.SafePointCheckpoint(run_dir / "checkpoints", cfg.train.checkpoint_every_n_steps)
-    cbs: list = [ckpt_cb, safe_cb, *(callbacks or [])]
+    cbs: list = [ckpt_cb, safe_cb, *(callbacks or []), *panoptes_callbacks(cfg, run_dir)]
     if cfg.ema.enabled:
         cbs.append(PowerEMA(power=cfg.ema.power, max_decay=cfg.ema.max_decay))
     if cfg.train.progress_bar:
