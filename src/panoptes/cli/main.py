@@ -16,6 +16,8 @@ BUILTIN_COMMANDS = (
     "panoptes.cli.sim",
     "panoptes.cli.report",
     "panoptes.cli.bench",
+    "panoptes.cli.data_cmd",
+    "panoptes.cli.checkpoint_cmd",
 )
 ENTRY_POINT_GROUP = "panoptes.cli"
 
