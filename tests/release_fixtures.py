@@ -124,3 +124,155 @@ def write_release_zarr(path: Path, episodes) -> Path:
         for i in range(len(RELEASE_CAMERAS)):
             write_array(zf, f"data/camera{i}_rgb", np.ascontiguousarray(bgr[:, i]), 1, JPEGXL, "|u1")
     return path
+
+
+# ---- the release's checkpoint (formats.md §2) ------------------------------------------------------------
+
+
+def release_state_dict(
+    *,
+    n_emb: int = 768,
+    vit_width: int = 768,
+    vit_depth: int = 12,
+    img: int = 224,
+    n_layers: int = 7,
+    n_cam: int = 21,
+    T_o: int = 2,
+    T_p: int = 16,
+    J: int = 9,
+    seed: int = 0,
+) -> dict:
+    """A policy state dict with the key names and shapes of formats.md §2.4, random values."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape, std=0.02, mean=0.0):
+        return torch.randn(*shape, generator=g) * std + mean
+
+    sd = {"_dummy_variable": torch.empty(0), "obs_encoder._dummy_variable": torch.empty(0)}
+    sd["model._dummy_variable"] = torch.empty(0)
+    vit = "obs_encoder.key_model_map.camera0_rgb."
+    w, n_tok = vit_width, (img // 16) ** 2 + 1
+    sd[vit + "cls_token"] = r(1, 1, w)
+    sd[vit + "pos_embed"] = r(1, n_tok, w)
+    sd[vit + "patch_embed.proj.weight"] = r(w, 3, 16, 16)
+    for norm in ("norm_pre", "norm"):
+        sd[vit + f"{norm}.weight"], sd[vit + f"{norm}.bias"] = r(w, std=0.1, mean=1.0), r(w)
+    for b in range(vit_depth):
+        p = f"{vit}blocks.{b}."
+        for norm in ("norm1", "norm2"):
+            sd[p + f"{norm}.weight"], sd[p + f"{norm}.bias"] = r(w, std=0.1, mean=1.0), r(w)
+        for name, (o, i) in {
+            "attn.qkv": (3 * w, w),
+            "attn.proj": (w, w),
+            "mlp.fc1": (4 * w, w),
+            "mlp.fc2": (w, 4 * w),
+        }.items():
+            sd[p + f"{name}.weight"], sd[p + f"{name}.bias"] = r(o, i), r(o)
+    proj = "obs_encoder.key_projection_map."
+    for key, (o, i) in {
+        "camera0_rgb": (n_emb // 2, w),
+        "joint_pos": (n_emb, J),
+        "camera_pos": (n_emb // 4, 3),
+        "camera_ori": (n_emb // 4, 6),
+    }.items():
+        sd[proj + f"{key}.weight"], sd[proj + f"{key}.bias"] = r(o, i, std=0.2), r(o)
+    sd["model.pos_emb"] = r(1, T_p, n_emb)
+    sd["model.cond_pos_emb"] = r(1, T_o * n_cam + T_o + 1, n_emb)
+    sd["model.input_emb.weight"], sd["model.input_emb.bias"] = r(n_emb, J, std=0.2), r(n_emb)
+    sd["model.head.weight"], sd["model.head.bias"] = r(J, n_emb, std=0.2), r(J)
+    sd["model.ln_f.weight"], sd["model.ln_f.bias"] = r(n_emb, std=0.1, mean=1.0), r(n_emb)
+    for layer in range(n_layers):
+        p = f"model.decoder.layers.{layer}."
+        for attn in ("self_attn", "multihead_attn"):
+            sd[p + f"{attn}.in_proj_weight"], sd[p + f"{attn}.in_proj_bias"] = r(3 * n_emb, n_emb), r(3 * n_emb)
+            sd[p + f"{attn}.out_proj.weight"], sd[p + f"{attn}.out_proj.bias"] = r(n_emb, n_emb), r(n_emb)
+        sd[p + "linear1.weight"], sd[p + "linear1.bias"] = r(4 * n_emb, n_emb), r(4 * n_emb)
+        sd[p + "linear2.weight"], sd[p + "linear2.bias"] = r(n_emb, 4 * n_emb), r(n_emb)
+        for norm in ("norm1", "norm2", "norm3"):
+            sd[p + f"{norm}.weight"], sd[p + f"{norm}.bias"] = r(n_emb, std=0.1, mean=1.0), r(n_emb)
+    dims = {"action": J, "joint_pos": J, "camera_pos": 3 * n_cam, "camera_ori": 6 * n_cam}
+    dims |= {f"camera{i}_rgb": 1 for i in range(n_cam)}
+    for key, d in dims.items():
+        p = f"normalizer.params_dict.{key}."
+        if key.endswith("_rgb"):  # images are the identity (§1.8)
+            lo, hi = torch.zeros(d), torch.ones(d)
+            scale, offset = torch.ones(d), torch.zeros(d)
+        else:
+            lo = r(d, std=0.3) + (math.pi - 0.8 if key in ("action", "joint_pos") else -0.4)
+            hi = lo + 0.5 + torch.rand(d, generator=g)
+            scale = 2 / (hi - lo)
+            offset = -1 - scale * lo
+        sd[p + "offset"], sd[p + "scale"] = offset, scale
+        mean = (lo + hi) / 2
+        std = (hi - lo) / 4
+        for stat, v in {"max": hi, "mean": mean, "min": lo, "std": std}.items():
+            sd[p + f"input_stats.{stat}"] = v
+    return sd
+
+
+def release_cfg(task: str = "sweep") -> dict:
+    """A resolved workspace cfg with the top-level keys of formats.md §2.2, in their order."""
+    cams = {f"camera{i}_rgb": {"shape": [3, 224, 224], "type": "rgb", "horizon": 2} for i in range(21)}
+    low = {"joint_pos": [9], "camera_pos": [21, 3], "camera_ori": [21, 6]}
+    shape_meta = {"obs": cams | {k: {"shape": v, "horizon": 2} for k, v in low.items()}, "action": {"shape": [9]}}
+    return {
+        "name": "train_diffusion_transformer_timm",
+        "_target_": "diffusion_policy.workspace.train_diffusion_transformer_timm_workspace."
+        "TrainDiffusionTransformerTimmWorkspace",
+        "task_name": task,
+        "shape_meta": shape_meta,
+        "exp_name": "default",
+        "n_action_steps": 8,
+        "n_emb": 768,
+        "policy": {
+            "_target_": "diffusion_policy.policy.diffusion_transformer_timm_policy.DiffusionTransformerTimmPolicy",
+            "noise_scheduler": {
+                "_target_": "diffusers.DDIMScheduler",
+                "num_train_timesteps": 50,
+                "beta_schedule": "squaredcos_cap_v2",
+                "clip_sample": True,
+                "set_alpha_to_one": True,
+                "steps_offset": 0,
+                "prediction_type": "epsilon",
+            },
+            "obs_encoder": {
+                "_target_": "diffusion_policy.model.vision.transformer_obs_encoder.TransformerObsEncoder",
+                "model_name": "vit_base_patch16_clip_224.openai",
+                "pretrained": True,
+                "frozen": False,
+                "transforms": [{"_target_": "torchvision.transforms.ColorJitter", "brightness": [0.7, 1.3]}],
+            },
+            "num_inference_steps": 16,
+            "input_pertub": 0.1,
+        },
+        "ema": {"_target_": "diffusion_policy.model.diffusion.ema_model.EMAModel", "power": 0.75},
+        "dataloader": {"batch_size": 32},
+        "val_dataloader": {"batch_size": 32},
+        "optimizer": {"lr": 3e-4},
+        "training": {"use_ema": True, "resume": False},
+        "logging": {"mode": "online"},
+        "checkpoint": {"topk": {"k": 5}},
+        "output_dir": "data/outputs/x",
+        "multi_run": {"run_dir": "data/outputs/x"},
+        "task": {"name": task, "dataset": {"_target_": "x.SnakeBlockPushDataset"}},
+    }
+
+
+def write_release_checkpoint(path: Path, state: dict, ema_state: dict | None = None, cfg: dict | None = None) -> Path:
+    """torch.save of the workspace payload with dill, as base_workspace.save_checkpoint writes it (§2.1-2.2)."""
+    import dill
+    import torch
+    from omegaconf import OmegaConf
+
+    conf = OmegaConf.create(cfg or release_cfg())
+    OmegaConf.set_struct(conf, True)
+    payload = {
+        "cfg": conf,
+        "state_dicts": {"model": state, "ema_model": ema_state if ema_state is not None else state},
+        "pickles": {"_output_dir": dill.dumps(None), "global_step": dill.dumps(1234), "epoch": dill.dumps(7)},
+    }
+    with open(path, "wb") as f:
+        torch.save(payload, f, pickle_module=dill)
+    return path

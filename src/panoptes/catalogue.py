@@ -15,13 +15,15 @@ encoders = Registry(
         "panoptes.encoders.resnet",
         "panoptes.encoders.efficientnet_lite",
         "panoptes.encoders.tiny",
+        "panoptes.encoders.release_vit",
     ),
 )
 pose_encodings = Registry("pose_encodings", "pose encoding", builtins=("panoptes.pose.encodings",))
 observations = Registry("observations", "observation variant", builtins=("panoptes.observations",))
 noise_schedulers = Registry("noise_schedulers", "noise scheduler", builtins=("panoptes.policy.schedulers",))
 tasks = Registry("tasks", "task", builtins=("panoptes.sim.tasks",))
+policies = Registry("policies", "policy architecture", builtins=("panoptes.policy.archs",))
 
 
 def registries() -> dict[str, Registry]:
-    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks)}
+    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks, policies)}

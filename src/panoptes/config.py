@@ -86,6 +86,7 @@ class PolicyConfig:
     d_ff: int = 3072
     dropout: float = 0.1
     image_dim: int = 384  # image-feature projection; d_model - image_dim is the pose encoding's width
+    arch: str = "whole-body"  # registered policy architecture (panoptes.policy.archs)
 
     def __post_init__(self) -> None:
         if not (1 <= self.T_a <= self.T_p):
@@ -404,3 +405,4 @@ def check_catalogue_names(cfg: ExperimentConfig) -> None:
     catalogue.observations.get(cfg.observation.variant)
     catalogue.tasks.get(cfg.task)
     catalogue.robots.get(cfg.robot)
+    catalogue.policies.get(cfg.policy.arch)

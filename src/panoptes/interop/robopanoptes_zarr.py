@@ -34,37 +34,13 @@ import torch
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.interop.zarr_zip import ZarrFormatError, ZarrZip
+from panoptes.policy.release import RELEASE_CAMERAS
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import CameraKinematics, rotation_from_6d
 from panoptes.runtime.interfaces import Frame
 
 RELEASE_HZ = 30.0  # teleop/run_env.py control_rate (formats.md §1.7)
 SERVO_OFFSET = math.pi  # model angle = servo angle - pi (formats.md §1.5)
-
-# Stored image array index -> camera name (formats.md §1.4 table; stored index = robot.md policy index).
-RELEASE_CAMERAS: tuple[str, ...] = (
-    "head_tip",
-    "head_front",
-    "head_back",
-    "head_left",
-    "head_right",
-    "link8_side1",
-    "link6_side1",
-    "link4_side1",
-    "link2_side1",
-    "link8_side0",
-    "link6_side0",
-    "link4_side0",
-    "link2_side0",
-    "link7_side0",
-    "link5_side0",
-    "link3_side0",
-    "link1_side0",
-    "link7_side1",
-    "link5_side1",
-    "link3_side1",
-    "link1_side1",
-)
 
 
 def release_image_key(i: int) -> str:

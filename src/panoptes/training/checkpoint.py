@@ -45,7 +45,7 @@ def load_policy(
 ) -> LoadedPolicy:
     """Rebuild the policy with its EMA weights, in eval mode. ``robot`` is the robot it will drive;
     a different camera layout or geometry raises instead of silently mis-pairing cameras."""
-    from panoptes.policy.model import WholeBodyPolicy
+    from panoptes.policy.archs import build_policy
 
     ckpt = read_checkpoint(path)
     meta = ckpt[CHECKPOINT_KEY]
@@ -61,7 +61,7 @@ def load_policy(
         raise CheckpointError(f"{path} needs cameras {missing}, which robot {robot.name} does not have")
     # The weights come from the checkpoint: do not look for pretrained encoder files.
     cfg.encoder.weights = "random"
-    policy = WholeBodyPolicy(cfg, robot, meta["stats"])
+    policy = build_policy(cfg, robot, meta["stats"])
     if list(policy.camera_names) != list(meta["cameras"]):
         raise CheckpointError(f"camera order {policy.camera_names} differs from the checkpoint's {meta['cameras']}")
     state = {k.removeprefix("policy."): v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
