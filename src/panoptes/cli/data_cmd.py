@@ -155,18 +155,33 @@ def run_import_zarr(args: argparse.Namespace) -> int:
 
 
 def run_import_lerobot(args: argparse.Namespace) -> int:
-    from panoptes.interop.lerobot import import_lerobot
+    from panoptes.interop.lerobot import import_lerobot, read_info
     from panoptes.robot import get_robot
 
     mapping = json.loads(args.mapping.read_text()) if args.mapping else None
-    report = import_lerobot(args.root, args.out, get_robot(args.robot), mapping=mapping, jpeg_quality=args.jpeg_quality)
+    total = int(read_info(args.root)["total_frames"])
+    with _progress(total, "importing") as bar:
+        report = import_lerobot(
+            args.root,
+            args.out,
+            get_robot(args.robot),
+            mapping=mapping,
+            jpeg_quality=args.jpeg_quality,
+            progress=bar.update,
+        )
     print(f"{report['episodes']} episodes, {report['frames']} frames imported into {args.out}")
     return 0
 
 
 def run_export_lerobot(args: argparse.Namespace) -> int:
-    from panoptes.interop.lerobot import export_lerobot
+    from panoptes.data.writer import read_manifest
+    from panoptes.interop.lerobot_export import export_lerobot
 
-    report = export_lerobot(args.root, args.out, repo_id=args.repo_id, codec=args.codec, crf=args.crf)
+    total = int(read_manifest(args.root)["n_steps"])
+    with _progress(total, "exporting") as bar:
+        report = export_lerobot(
+            args.root, args.out, repo_id=args.repo_id, codec=args.codec, crf=args.crf, progress=bar.update
+        )
     print(f"{report['episodes']} episodes, {report['frames']} frames exported to {args.out}")
+    print(f"load it with LeRobot: LeRobotDataset({report['repo_id']!r}, root={str(args.out)!r})")
     return 0
