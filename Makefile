@@ -63,6 +63,13 @@ ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TAS
 	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) $(if $(MINUTES),--minutes $(MINUTES))
 	$(PANOPTES) report
 
+.PHONY: interop-check
+LEROBOT_VENV ?= .venv-lerobot
+interop-check: $(STAMP) ## LeRobot's own library loads our export and its datasets import (own venv; downloads lerobot)
+	test -x $(LEROBOT_VENV)/bin/python || python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install -q lerobot
+	MUJOCO_GL=$(MUJOCO_GL) bash tests/interop/lerobot_check.sh $(PY) $(LEROBOT_VENV)/bin/python
+
 .PHONY: bench
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)
 	$(PANOPTES) bench all --threads $(or $(THREADS),1)

@@ -182,3 +182,30 @@ def test_imported_jpegs_decode_to_rgb_of_the_right_size(release_zip, robot, tmp_
         member = next(n for n in names if n.endswith(".head_tip.jpg"))
         assert decode_jpeg(tf.extractfile(member).read()).shape == (32, 32, 3)
     assert read_manifest(out)["n_steps"] == 32
+
+
+@pytest.mark.slow  # ~30 s: Lightning start-up and the cache build dominate
+def test_imported_release_data_trains_with_the_feature_cache(release_zip, robot, tmp_path):
+    from panoptes.config import load_experiment
+    from panoptes.training.fit import train
+
+    out = tmp_path / "sweep"
+    import_release_dataset(release_zip, out, robot, ImportSettings(obs_hz=30.0), log=lambda m: None)
+    experiments = Path(__file__).resolve().parents[1] / "experiments"
+    tiny = ["encoder.name=tiny-cnn", "encoder.weights=random", "policy.n_layers=1", "policy.d_model=32",
+            "policy.n_heads=2", "policy.d_ff=64", "policy.image_dim=16", "diffusion.inference_steps=2",
+            "data.batch_size=4", "data.num_workers=0", "train.max_steps=2", "train.progress_bar=false",
+            "optim.warmup_steps=1", "tracking.enabled=false"]  # fmt: skip
+    cfg = load_experiment(
+        experiments / "sweep" / "whole_body.yaml",
+        [
+            *tiny,
+            f"data.path={out}",
+            f"output_dir={tmp_path / 'runs'}",
+            "data.feature_cache=true",
+            f"data.cache_dir={tmp_path / 'cache'}",
+        ],  # fmt: skip
+    )
+    result = train(cfg)
+    assert result.steps == 2 and result.checkpoint.exists()
+    assert any((tmp_path / "cache").rglob("*")), "the feature cache was built"
