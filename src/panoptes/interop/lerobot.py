@@ -45,16 +45,37 @@ class LeRobotFormatError(ValueError):
 def feature_stats(x: np.ndarray, image: bool = False) -> dict[str, Any]:
     """LeRobot's stats: min, max, mean, std, count and quantiles per dimension; images per channel
     as (3, 1, 1) in [0, 1]."""
-    if image:  # (n, H, W, 3) uint8 -> per channel
-        v = x.reshape(-1, 3).astype(np.float64) / 255.0
-        shape = lambda a: np.asarray(a).reshape(3, 1, 1).tolist()  # noqa: E731
-    else:
-        v = x.reshape(len(x), -1).astype(np.float64)
-        shape = lambda a: np.asarray(a).tolist()  # noqa: E731
-    out = {"min": shape(v.min(0)), "max": shape(v.max(0)), "mean": shape(v.mean(0)), "std": shape(v.std(0))}
+    if image:
+        return _image_stats(x)
+    v = x.reshape(len(x), -1).astype(np.float64)
+    out = {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(), "std": v.std(0).tolist()}
     out["count"] = [int(len(x))]
     for name, q in QUANTILES.items():
-        out[name] = shape(np.quantile(v, q, axis=0))
+        out[name] = np.quantile(v, q, axis=0).tolist()
+    return out
+
+
+def _image_stats(x: np.ndarray) -> dict[str, Any]:
+    """(n, H, W, 3) uint8 -> per-channel stats from 256-bin histograms (exact, and fast)."""
+    hist = np.stack([np.bincount(x[..., c].reshape(-1), minlength=256) for c in range(3)])  # (3, 256)
+    levels = np.arange(256) / 255.0
+    total = hist.sum(1)
+    mean = (hist * levels).sum(1) / total
+    std = np.sqrt(np.maximum((hist * levels**2).sum(1) / total - mean**2, 0.0))
+    cdf = np.cumsum(hist, 1) / total[:, None]
+
+    def shape(a) -> list:
+        return np.asarray(a, dtype=np.float64).reshape(3, 1, 1).tolist()
+
+    out = {
+        "min": shape([levels[np.nonzero(h)[0][0]] for h in hist]),
+        "max": shape([levels[np.nonzero(h)[0][-1]] for h in hist]),
+        "mean": shape(mean),
+        "std": shape(std),
+        "count": [int(len(x))],
+    }
+    for name, q in QUANTILES.items():
+        out[name] = shape([levels[np.searchsorted(c, q)] for c in cdf])
     return out
 
 
