@@ -39,5 +39,5 @@ def run_import(args: argparse.Namespace) -> int:
     print(result.accounting.summary())
     for note in result.notes:
         print(f"note: {note}")
-    print(f"run it: panoptes sim eval --policy {result.out}  (or panoptes rollout --checkpoint {result.out})")
+    print(f"run it: panoptes sim eval --checkpoint {result.out}  (or panoptes rollout --checkpoint {result.out})")
     return 0
