@@ -209,3 +209,11 @@ def test_imported_release_data_trains_with_the_feature_cache(release_zip, robot,
     result = train(cfg)
     assert result.steps == 2 and result.checkpoint.exists()
     assert any((tmp_path / "cache").rglob("*")), "the feature cache was built"
+
+
+def test_a_missing_codec_extra_says_what_to_install(release_zip, robot, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "imagecodecs", None)  # as if the interop extra were not installed
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[interop\]'"):
+        import_release_dataset(release_zip, tmp_path / "o", robot, log=lambda m: None)
