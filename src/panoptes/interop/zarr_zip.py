@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from panoptes.interop.codecs import import_imagecodecs
+from panoptes.interop.codecs import MissingExtraError, import_imagecodecs
 
 _CODECS = ("blosc", "zstd", "imagecodecs_jpegxl")
 
@@ -155,6 +155,8 @@ class ZarrArray:
                 return data.reshape(m.chunks)
             arr = np.frombuffer(bytes(data), dtype=m.dtype)
             return arr.reshape(m.chunks, order=m.order)
+        except MissingExtraError:
+            raise
         except Exception as e:  # a codec's own error type varies; re-raised with the location
             raise ZarrFormatError(f"{where} does not decode ({type(e).__name__}: {e})") from e
 
