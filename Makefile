@@ -34,7 +34,7 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt hardware_drivers/setup.cfg
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIPC) --upgrade pip
 	$(PIPC) torch==2.14.1 torchvision==0.29.1
-	$(PIPC) -e '.[sim,dev]'
+	$(PIPC) -e '.[sim,dev,interop]'
 	$(PIPC) -e hardware_drivers
 	touch $@
 
@@ -72,6 +72,13 @@ demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, eva
 ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TASK=sweep SEEDS="0 1"
 	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) $(if $(MINUTES),--minutes $(MINUTES))
 	$(PANOPTES) report
+
+.PHONY: interop-check
+LEROBOT_VENV ?= .venv-lerobot
+interop-check: $(STAMP) ## LeRobot's own library loads our export and its datasets import (own venv; downloads lerobot)
+	test -x $(LEROBOT_VENV)/bin/python || python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install -q lerobot
+	MUJOCO_GL=$(MUJOCO_GL) bash tests/interop/lerobot_check.sh $(PY) $(LEROBOT_VENV)/bin/python
 
 .PHONY: bench
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)

@@ -15,6 +15,7 @@ encoders = Registry(
         "panoptes.encoders.resnet",
         "panoptes.encoders.efficientnet_lite",
         "panoptes.encoders.tiny",
+        "panoptes.encoders.release_vit",
     ),
 )
 pose_encodings = Registry("pose_encodings", "pose encoding", builtins=("panoptes.pose.encodings",))
@@ -25,7 +26,8 @@ tasks = Registry("tasks", "task", builtins=("panoptes.sim.tasks",))
 # the sweep expert). Each entry is ``(task, rng) -> ScriptedExpert``. Experts import tasks, never the
 # reverse, so a plugin task brings its own expert through the entry-point group ``panoptes.experts``.
 experts = Registry("experts", "expert", builtins=("panoptes.sim.experts",))
+policies = Registry("policies", "policy architecture", builtins=("panoptes.policy.archs",))
 
 
 def registries() -> dict[str, Registry]:
-    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks, experts)}
+    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks, experts, policies)}

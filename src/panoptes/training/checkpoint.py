@@ -94,7 +94,7 @@ def load_policy(
 ) -> LoadedPolicy:
     """Rebuild the policy with its EMA weights, in eval mode. ``robot`` is the robot it will drive;
     a different camera layout or geometry raises instead of silently mis-pairing cameras."""
-    from panoptes.policy.model import WholeBodyPolicy
+    from panoptes.policy.archs import build_policy
 
     ckpt = read_checkpoint(path)
     meta = ckpt[CHECKPOINT_KEY]
@@ -115,7 +115,7 @@ def load_policy(
         cfg.encoder.weights = identity["file"]
     # (weights null: resolved again here, through the encoder's environment variable or packaged file)
     try:
-        policy = WholeBodyPolicy(cfg, robot, meta["stats"])
+        policy = build_policy(cfg, robot, meta["stats"])
     except FileNotFoundError as e:
         if identity is None:
             raise
