@@ -494,7 +494,7 @@ def check_catalogue_names(cfg: ExperimentConfig) -> None:
     catalogue.tasks.get(cfg.task)
     if cfg.robot.endswith((".yaml", ".yml")):  # a robot layout file (panoptes.robot.layout), loaded by path
         if not Path(cfg.robot).is_file():
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"robot layout {cfg.robot} does not exist (robot: a registered name or a .yaml file)"
             )
     else:
