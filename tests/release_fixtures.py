@@ -112,9 +112,11 @@ def write_release_zarr(path: Path, episodes) -> Path:
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
         for g in (".zgroup", "data/.zgroup", "meta/.zgroup"):
             zf.writestr(g, json.dumps({"zarr_format": 2}))
-        zf.writestr("meta/episode_ends/.zarray", _zarray(ends.shape, ends.shape, "<i8", None))
+        # one chunk, re-chunked to int(1.5 E) as the buffer grew: the chunk is longer than the array
+        chunk = max(len(ends), int(1.5 * len(ends)))
+        zf.writestr("meta/episode_ends/.zarray", _zarray(ends.shape, (chunk,), "<i8", None))
         zf.writestr("meta/episode_ends/.zattrs", "{}")
-        zf.writestr("meta/episode_ends/0", ends.tobytes())
+        zf.writestr("meta/episode_ends/0", np.concatenate([ends, np.zeros(chunk - len(ends), "<i8")]).tobytes())
         write_array(zf, "data/joint_pos", cat["joints"] + math.pi, L0, BLOSC_ZSTD, "<f8")
         write_array(zf, "data/joint_vel", np.zeros_like(cat["joints"]), L0, BLOSC_ZSTD, "<f8")
         write_array(zf, "data/action", cat["action"] + math.pi, L0, BLOSC_ZSTD, "<f8")
