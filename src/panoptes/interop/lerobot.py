@@ -368,7 +368,9 @@ def import_lerobot(
                     )
                     if progress:
                         progress(1)
-                recorder.commit(info={"source": str(root), "lerobot_episode": int(ep["episode_index"])})
+                recorder.commit(
+                    info={"source": str(root), "lerobot_episode": int(ep["episode_index"]), "tasks": ep.get("tasks")}
+                )
             frames += L
     finally:
         for r in readers.values():
