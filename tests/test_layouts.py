@@ -123,7 +123,7 @@ def test_a_second_layout_collects_trains_and_evaluates_with_no_code_change(tmp_p
         [
             f"robot={SNAKE5}",
             "task=turn",
-            "observation.variant=neck",
+            "observation.variant=whole-body",  # every body camera of this layout: 11
             "encoder.name=tiny-cnn",
             "encoder.weights=random",
             "policy.n_layers=1",
@@ -144,6 +144,7 @@ def test_a_second_layout_collects_trains_and_evaluates_with_no_code_change(tmp_p
     result = train(cfg)
     loaded = load_policy(result.checkpoint)  # the robot comes back from its layout file
     assert loaded.robot == snake and loaded.policy.n_joints == 5
+    assert loaded.policy.camera_names == [c.name for c in snake.body_cameras] and loaded.policy.n_cond_tokens == 25
 
     out = evaluate(
         str(result.checkpoint),

@@ -23,17 +23,22 @@ class PoseSource(StrEnum):
 @dataclass(frozen=True, kw_only=True)
 class ObservationVariant:
     name: str
-    cameras: tuple[str, ...]
+    cameras: tuple[str, ...]  # on RoboPanoptes; ``cameras_for(robot)`` is what a policy uses
     pose_source: PoseSource
     paper_row: str
+    every_body_camera: bool = False  # whole-body: all of the robot's body cameras, whatever its layout
+
+    def cameras_for(self, robot: RobotDescription) -> tuple[str, ...]:
+        """The camera names this variant sees on ``robot``, in policy order."""
+        return tuple(c.name for c in robot.body_cameras) if self.every_body_camera else self.cameras
 
     def check(self, robot: RobotDescription) -> None:
-        for c in self.cameras:
+        for c in self.cameras_for(robot):
             robot.camera(c)  # raises with the robot's camera names
 
 
-def _variant(name: str, cameras, pose_source: PoseSource, paper_row: str) -> ObservationVariant:
-    v = ObservationVariant(name=name, cameras=tuple(cameras), pose_source=pose_source, paper_row=paper_row)
+def _variant(name: str, cameras, pose_source: PoseSource, paper_row: str, **kw) -> ObservationVariant:
+    v = ObservationVariant(name=name, cameras=tuple(cameras), pose_source=pose_source, paper_row=paper_row, **kw)
     observations.add(name, v)
     return v
 
@@ -44,7 +49,9 @@ def _body_cameras() -> tuple[str, ...]:
     return tuple(c.name for c in robopanoptes().body_cameras)
 
 
-WHOLE_BODY = _variant("whole-body", _body_cameras(), PoseSource.FK, "RoboPanoptes (all 21 body cameras)")
+WHOLE_BODY = _variant(
+    "whole-body", _body_cameras(), PoseSource.FK, "RoboPanoptes (all 21 body cameras)", every_body_camera=True
+)
 HEAD = _variant("head", ("head_tip",), PoseSource.FK, "Head Camera")
 NECK = _variant("neck", ("head_front", "head_back", "head_left", "head_right"), PoseSource.FK, "Neck Cameras")
 TOP_DOWN = _variant("top-down", ("top_down",), PoseSource.STATIC, "Top-down Camera")

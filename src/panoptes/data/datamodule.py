@@ -78,7 +78,7 @@ class DemoDataModule(pl.LightningDataModule):
         self.jitter = jitter
         self.variant = get_variant(cfg.observation.variant)
         self.variant.check(robot)
-        self.camera_names: list[str] = list(self.variant.cameras)
+        self.camera_names: list[str] = list(self.variant.cameras_for(robot))
         self.root = Path(cfg.data.path)
         pad_after = cfg.data.pad_after if cfg.data.pad_after is not None else cfg.policy.T_a - 1
         self.spec = WindowSpec(T_o=cfg.policy.T_o, T_p=cfg.policy.T_p, pad_after=pad_after)

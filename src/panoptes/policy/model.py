@@ -55,7 +55,7 @@ class WholeBodyPolicy(nn.Module):
         self.cfg = cfg
         self.variant = get_variant(cfg.observation.variant)
         self.variant.check(robot)
-        self.camera_names: list[str] = list(self.variant.cameras)
+        self.camera_names: list[str] = list(self.variant.cameras_for(robot))
         self.n_cameras = len(self.camera_names)
         self.n_joints = robot.n_joints
         p = cfg.policy
