@@ -23,7 +23,7 @@ class PoseSource(StrEnum):
 @dataclass(frozen=True, kw_only=True)
 class ObservationVariant:
     name: str
-    cameras: tuple[str, ...]  # on RoboPanoptes; ``cameras_for(robot)`` is what a policy uses
+    cameras: tuple[str, ...]  # fixed names; empty for whole-body. ``cameras_for(robot)`` is what to use
     pose_source: PoseSource
     paper_row: str
     every_body_camera: bool = False  # whole-body: all of the robot's body cameras, whatever its layout
@@ -43,15 +43,7 @@ def _variant(name: str, cameras, pose_source: PoseSource, paper_row: str, **kw) 
     return v
 
 
-def _body_cameras() -> tuple[str, ...]:
-    from panoptes.robot.robopanoptes import robopanoptes
-
-    return tuple(c.name for c in robopanoptes().body_cameras)
-
-
-WHOLE_BODY = _variant(
-    "whole-body", _body_cameras(), PoseSource.FK, "RoboPanoptes (all 21 body cameras)", every_body_camera=True
-)
+WHOLE_BODY = _variant("whole-body", (), PoseSource.FK, "RoboPanoptes (all 21 body cameras)", every_body_camera=True)
 HEAD = _variant("head", ("head_tip",), PoseSource.FK, "Head Camera")
 NECK = _variant("neck", ("head_front", "head_back", "head_left", "head_right"), PoseSource.FK, "Neck Cameras")
 TOP_DOWN = _variant("top-down", ("top_down",), PoseSource.STATIC, "Top-down Camera")

@@ -64,7 +64,7 @@ def _dataset(cfg, root: Path, episodes: int, steps: int, side: int) -> Path:
     from panoptes.observations import get_variant
     from panoptes.robot.registry import get_robot
 
-    cameras = list(get_variant(cfg.observation.variant).cameras)
+    cameras = list(get_variant(cfg.observation.variant).cameras_for(get_robot(cfg.robot)))
     log(f"data: writing {episodes} episodes x {steps} steps x {len(cameras)} cameras at {side}x{side}")
     write_synthetic_dataset(root, get_robot(cfg.robot), episodes, steps, side, cameras=cameras, val_every=10_000)
     return root
@@ -130,8 +130,9 @@ def loader_epoch(loader) -> int:
 
 def throughput(cfg, args, root: Path, workers: list[int]) -> list[dict[str, Any]]:
     from panoptes.observations import get_variant
+    from panoptes.robot.registry import get_robot
 
-    cameras = list(get_variant(cfg.observation.variant).cameras)
+    cameras = list(get_variant(cfg.observation.variant).cameras_for(get_robot(cfg.robot)))
     loaders = {f"loader-w{w}": _loader(cfg, root, args.batch_size, w)[0] for w in workers}
     counts: dict[str, int] = {}
 

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     cfg = bench_config(args.experiment, args.overrides, args.weights)
     robot = get_robot(cfg.robot)
-    cameras = list(get_variant(cfg.observation.variant).cameras)
+    cameras = list(get_variant(cfg.observation.variant).cameras_for(get_robot(cfg.robot)))
     fk = CameraKinematics(robot, cameras)
     lo, hi = (torch.as_tensor(robot.joint_limits[:, i], dtype=torch.float32) for i in (0, 1))
     q = lo + (hi - lo) * torch.rand(args.configs, robot.n_joints, generator=torch.Generator().manual_seed(0))

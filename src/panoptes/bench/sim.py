@@ -62,9 +62,10 @@ def control_step(cfg, args) -> list[dict[str, Any]]:
     import numpy as np
 
     from panoptes.observations import get_variant
+    from panoptes.robot.registry import get_robot
     from panoptes.sim.backend import import_mujoco
 
-    cameras = list(get_variant(cfg.observation.variant).cameras)
+    cameras = list(get_variant(cfg.observation.variant).cameras_for(get_robot(cfg.robot)))
     env = _env(args.task, args.size, cameras)
     env.reset(0)
     rng = np.random.default_rng(0)

@@ -94,7 +94,7 @@ def _dataset(cfg, root: Path, windows: int, image_size: int | None) -> Path:
     spec = WindowSpec(T_o=cfg.policy.T_o, T_p=cfg.policy.T_p, pad_after=cfg.policy.T_a - 1)
     length = next(n for n in range(1, EPISODE_STEPS + 1) if spec.n_windows(n) >= windows or n == EPISODE_STEPS)
     episodes = max(1, math.ceil(windows / spec.n_windows(length)))
-    cameras = list(get_variant(cfg.observation.variant).cameras)
+    cameras = list(get_variant(cfg.observation.variant).cameras_for(get_robot(cfg.robot)))
     log(f"train: writing {episodes} episodes x {length} steps x {len(cameras)} cameras at {side}x{side}")
     write_synthetic_dataset(root, robot, episodes, length, side, cameras=cameras, val_every=10_000)
     return root

@@ -43,7 +43,9 @@ log = logging.getLogger(__name__)
 SPLITS = ("train", "val")
 
 
-def check_cameras(manifest: dict[str, Any], cameras: list[str], variant: str, root: Path) -> None:
+def check_cameras(
+    manifest: dict[str, Any], cameras: list[str], variant: str, root: Path, robot: RobotDescription
+) -> None:
     """Every camera the variant needs must have been recorded."""
     from panoptes import catalogue
 
@@ -51,7 +53,9 @@ def check_cameras(manifest: dict[str, Any], cameras: list[str], variant: str, ro
     missing = [c for c in cameras if c not in recorded]
     if missing:
         fits = [
-            n for n in catalogue.observations.names() if set(catalogue.observations.get(n).cameras) <= set(recorded)
+            n
+            for n in catalogue.observations.names()
+            if set(catalogue.observations.get(n).cameras_for(robot)) <= set(recorded)
         ]
         raise ValueError(
             f"observation variant {variant!r} needs camera(s) {missing}, which {root / 'manifest.json'} did not record "
@@ -143,7 +147,7 @@ class DemoDataModule(pl.LightningDataModule):
         if self.manifest is None:
             manifest = read_manifest(self.root)
             check_robot(manifest, self.robot, self.root)
-            check_cameras(manifest, self.camera_names, self.variant.name, self.root)
+            check_cameras(manifest, self.camera_names, self.variant.name, self.root, self.robot)
             self.manifest = manifest
         return self.manifest
 
