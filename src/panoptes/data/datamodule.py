@@ -44,7 +44,9 @@ log = logging.getLogger(__name__)
 SPLITS = ("train", "val")
 
 
-def check_cameras(manifest: dict[str, Any], cameras: list[str], variant: str, root: Path) -> None:
+def check_cameras(
+    manifest: dict[str, Any], cameras: list[str], variant: str, root: Path, robot: RobotDescription
+) -> None:
     """Every camera the variant needs must have been recorded."""
     from panoptes import catalogue
 
@@ -52,7 +54,9 @@ def check_cameras(manifest: dict[str, Any], cameras: list[str], variant: str, ro
     missing = [c for c in cameras if c not in recorded]
     if missing:
         fits = [
-            n for n in catalogue.observations.names() if set(catalogue.observations.get(n).cameras) <= set(recorded)
+            n
+            for n in catalogue.observations.names()
+            if set(catalogue.observations.get(n).cameras_for(robot)) <= set(recorded)
         ]
         raise DataError(
             f"observation variant {variant!r} needs camera(s) {missing}, which {root / 'manifest.json'} did not record "
@@ -79,7 +83,7 @@ class DemoDataModule(pl.LightningDataModule):
         self.jitter = jitter
         self.variant = get_variant(cfg.observation.variant)
         self.variant.check(robot)
-        self.camera_names: list[str] = list(self.variant.cameras)
+        self.camera_names: list[str] = list(self.variant.cameras_for(robot))
         self.root = Path(cfg.data.path)
         pad_after = cfg.data.pad_after if cfg.data.pad_after is not None else cfg.policy.T_a - 1
         self.spec = WindowSpec(T_o=cfg.policy.T_o, T_p=cfg.policy.T_p, pad_after=pad_after)
@@ -145,7 +149,7 @@ class DemoDataModule(pl.LightningDataModule):
         if self.manifest is None:
             manifest = read_manifest(self.root)
             check_robot(manifest, self.robot, self.root)
-            check_cameras(manifest, self.camera_names, self.variant.name, self.root)
+            check_cameras(manifest, self.camera_names, self.variant.name, self.root, self.robot)
             self.manifest = manifest
         return self.manifest
 
