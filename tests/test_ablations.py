@@ -19,7 +19,7 @@ train: {max_epochs: 1, max_steps: 3, limit_val_batches: 0, accelerator: cpu}
 """
 
 
-def test_ablations_train_evaluate_and_report(tmp_path):
+def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     profile = tmp_path / "tiny.yaml"
     profile.write_text(TINY_PROFILE)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -36,6 +36,22 @@ def test_ablations_train_evaluate_and_report(tmp_path):
     assert sorted(r.data.tags["panoptes.variant"] for r in trained) == ["top_down", "whole_body"]
     assert {r.data.params["train.max_minutes"] for r in trained} == {"2.0"}
     assert all(r.data.tags["panoptes.task"] == "sweep-easy" for r in trained)  # the CPU default scene
+
+    n_evals = len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id]))
+
+    # Run again: every finished cell and evaluation is found on disk, skipped and said so.
+    capsys.readouterr()
+    assert ablations.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("training already finished in") == 2 and out.count("(skipped)") == 2 + 4
+    # A cell that stopped half-way (no summary yet) resumes in its own folder and MLflow run.
+    (whole_body,) = (tmp_path / "out" / "runs" / "whole_body").iterdir()
+    (whole_body / "summary.json").unlink()
+    assert ablations.main(argv) == 0
+    out = capsys.readouterr().out
+    assert f"resuming the half-trained run {whole_body}" in out and (whole_body / "summary.json").exists()
+    assert len(client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])) == 2
+    assert len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id])) == n_evals
 
     written = write_report(uri, "panoptes-eval", tmp_path / "report")
     md = written["markdown"].read_text()

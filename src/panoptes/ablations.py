@@ -10,6 +10,10 @@ Training runs go to the MLflow experiment
 ``panoptes-ablations-<task>``, evaluations to ``panoptes-eval`` (tagged with variant and seed), where
 ``panoptes report`` groups them: mean and spread over seeds per variant and scenario, with the expert
 and do-nothing reference rows.
+
+Run again, it continues: finished (variant, seed) cells and evaluations are found on disk and skipped
+(said so), a half-trained cell resumes (see ``panoptes.demo.train_or_reuse``). SIGINT/SIGTERM stop it
+with what was kept and exit 130/143.
 """
 
 from __future__ import annotations
@@ -19,7 +23,9 @@ import os
 import sys
 from pathlib import Path
 
-from panoptes.demo import DEMO_ACTION_NOISE
+from panoptes.demo import DEMO_ACTION_NOISE, evaluate_or_reuse, train_or_reuse
+from panoptes.errors import ConfigError
+from panoptes.signals import exit_code, signal_name
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 DEFAULT_SIM_TASK = {"sweep": "sweep-easy"}  # what trains to a working policy in minutes on 2 cores
@@ -60,14 +66,13 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from panoptes.config import load_experiment
     from panoptes.sim.collect import CollectConfig, collect
-    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig, evaluate
-    from panoptes.training.fit import train
+    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig
 
     sim_task = args.sim_task or DEFAULT_SIM_TASK.get(args.task, args.task)
     variants = args.variants or VARIANTS[args.task]
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
-        raise SystemExit(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
+        raise ConfigError(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
     task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
     data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
     if not (data / "manifest.json").exists():
@@ -77,11 +82,12 @@ def main(argv: list[str] | None = None) -> int:
                           workers=args.workers, task_overrides=task_overrides, action_noise=args.action_noise)
         )  # fmt: skip
         if summary.interrupted:
-            print("interrupted during collection; the completed episodes are kept", file=sys.stderr)
-            return 130
+            print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
+                  f"episode(s) are kept in {data}; delete the folder or collect the rest into it", file=sys.stderr)  # fmt: skip
+            return exit_code(summary.signum)
 
     def run_eval(spec: str, label: str, scenario: str, seed: int | None) -> None:
-        r = evaluate(
+        r = evaluate_or_reuse(
             spec,
             EvalConfig(task=sim_task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
                        height=args.size, task_overrides=task_overrides, out_dir=str(Path(args.out) / "eval" / f"seed{seed}"),
@@ -104,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                  "train.progress_bar=false", *budget, *adjust.get(variant, []), *args.overrides],
                 profiles=[args.profile],
             )  # fmt: skip
-            result = train(cfg, tags={"panoptes.variant": variant, "panoptes.seed": str(seed)})
+            result = train_or_reuse(cfg, tags={"panoptes.variant": variant, "panoptes.seed": str(seed)})
             print(f"{variant} seed {seed}: {result.checkpoint}")
             for scenario in args.scenarios:
                 run_eval(str(result.checkpoint), variant, scenario, seed)
@@ -113,4 +119,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from panoptes.cli.main import run_guarded
+
+    sys.exit(run_guarded(main))

@@ -7,6 +7,10 @@ the MLflow runs and the checkpoint are.
 
 Every stage's size can be changed from the command line (``python -m panoptes.demo --help``); the
 defaults are what the README's measured figures used.
+
+Run again, it continues where it stopped: the collected episodes are reused, a finished training run
+of the same config is reused and a half-trained one resumes (``panoptes.stages``), and finished
+evaluations are read back, each said so. SIGINT/SIGTERM stop it with what was kept and exit 130/143.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import os
 import sys
 import time
 from pathlib import Path
+
+from panoptes.signals import exit_code, signal_name
 
 EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cpu.yaml"
 # Executed-target noise while collecting (sim/collect.py, DART). The sweep-easy expert still scores 0.96
@@ -54,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     from panoptes.config import load_experiment
     from panoptes.data.writer import read_manifest
     from panoptes.sim.collect import CollectConfig, collect
-    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig, evaluate
-    from panoptes.training.fit import train
+    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig
 
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -78,8 +83,9 @@ def main(argv: list[str] | None = None) -> int:
                           width=args.size, height=args.size, workers=args.workers, action_noise=args.action_noise)
         )  # fmt: skip
         if summary.interrupted:
-            print("interrupted during collection; the completed episodes are kept", file=sys.stderr)
-            return 130
+            print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
+                  "episode(s) are kept; run the demo again to continue", file=sys.stderr)  # fmt: skip
+            return exit_code(summary.signum)
         print(f"collected {summary.committed} episodes, {summary.episodes_per_minute:.1f} episodes/min")
     else:
         print(f"{args.data} already holds {have} episodes; reusing them")
@@ -91,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         [f"task={args.task}", f"data.path={args.data}", f"tracking.uri={args.mlflow_uri}",
          "tracking.experiment=panoptes-demo", *args.overrides],
     )  # fmt: skip
-    result = train(cfg)
+    result = train_or_reuse(cfg)
     timings["train_s"] = time.perf_counter() - t
     print(
         f"checkpoint: {result.checkpoint}  ({result.steps} steps, {result.metrics.get('train/steps_per_s', 0):.2f} steps/s)"
@@ -101,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for scenario in args.scenarios:
         for spec, label in ((str(result.checkpoint), cfg.name), (EXPERT, EXPERT), (DO_NOTHING, DO_NOTHING)):
-            r = evaluate(
+            r = evaluate_or_reuse(
                 spec,
                 EvalConfig(task=args.task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
                            height=args.size, out_dir=str(Path(args.out) / "eval"), mlflow_uri=args.mlflow_uri,
@@ -141,6 +147,35 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def train_or_reuse(cfg, **kwargs):
+    """``train(cfg)``, unless a run of exactly this config finished (reused) or stopped half-way
+    (resumed); says which."""
+    from panoptes.stages import finished_run, unfinished_run
+    from panoptes.training.fit import TrainResult, train
+
+    done = finished_run(cfg)
+    if done is not None:
+        print(f"training already finished in {done['run_dir']}: reusing {done['checkpoint']} (skipped)")
+        return TrainResult(run_dir=Path(done["run_dir"]), checkpoint=Path(done["checkpoint"]), metrics=done["metrics"],
+                           mlflow_run_id=done.get("mlflow", {}).get("run_id"), mlflow_uri=done.get("mlflow", {}).get("uri"),
+                           steps=done["steps"], seconds=done["seconds"])  # fmt: skip
+    half = unfinished_run(cfg)
+    if half is not None:
+        print(f"resuming the half-trained run {half}")
+    return train(cfg, resume=half, **kwargs)
+
+
+def evaluate_or_reuse(spec: str, cfg) -> dict:
+    from panoptes.sim.evaluate import evaluate
+    from panoptes.stages import finished_eval
+
+    done = finished_eval(spec, cfg, cfg.variant)
+    if done is not None:
+        print(f"  {cfg.scenario:<16} {cfg.variant:<12} already evaluated: {done['json']} (skipped)")
+        return done
+    return evaluate(spec, cfg)
+
+
 def print_table(rows: list[dict], scenarios: list[str]) -> None:
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     by = {(r["variant"], r["scenario"]): r for r in rows}
@@ -155,4 +190,6 @@ def print_table(rows: list[dict], scenarios: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from panoptes.cli.main import run_guarded
+
+    sys.exit(run_guarded(main))

@@ -99,7 +99,7 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
         policy = HoldPolicy(camera_names=["head_tip"])
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
     env = SimRobot(task, SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance))
-    out = Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
+    out = result_dir(cfg, variant)
     out.mkdir(parents=True, exist_ok=True)
     episodes = []
     try:
@@ -253,6 +253,11 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
         if artifacts is not None:
             mlflow.log_artifacts(str(artifacts))
         return run.info.run_id
+
+
+def result_dir(cfg: EvalConfig, variant: str) -> Path:
+    """Where an evaluation's ``result.json`` and contact sheets go."""
+    return Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
 
 
 def _slug(text: str) -> str:
