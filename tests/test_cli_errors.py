@@ -166,3 +166,9 @@ def test_hardware_faults_are_user_errors():
     assert str(e) == "no reply from servo 3 on /dev/ttyUSB0" and e.attempts == 3
     code = __import__("panoptes.cli.main", fromlist=["run_guarded"]).run_guarded(lambda: (_ for _ in ()).throw(e))
     assert code == 2
+
+
+def test_override_that_is_not_yaml_is_one_line(capsys):
+    code, _, err = run(capsys, "describe", "--experiment", WHOLE_BODY, "policy.T_a=[1")
+    assert_user_error(code, err, "override 'policy.T_a=[1': the value is not valid YAML")
+    assert "<unicode string>" not in err

@@ -412,7 +412,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         try:
             node[parts[-1]] = yaml.safe_load(raw)
         except yaml.YAMLError as e:
-            raise ConfigError(f"override {item!r}: the value is not valid YAML ({e})") from None
+            problem = getattr(e, "problem", None) or type(e).__name__
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({problem}); quote it") from None
     return data
 
 
