@@ -113,7 +113,7 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
     sim_config = SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance)
     env = SimRobot(task, sim_config, robot)
-    out = Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
+    out = result_dir(cfg, variant)
     out.mkdir(parents=True, exist_ok=True)
     episodes = []
     view = _top_down_view(env, cfg)
@@ -318,6 +318,11 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
         if artifacts is not None:
             mlflow.log_artifacts(str(artifacts))
         return run.info.run_id
+
+
+def result_dir(cfg: EvalConfig, variant: str) -> Path:
+    """Where an evaluation's ``result.json`` and contact sheets go."""
+    return Path(cfg.out_dir) / f"{cfg.task}_{cfg.scenario}_{_slug(variant)}"
 
 
 def _slug(text: str) -> str:
