@@ -35,7 +35,15 @@ class TopDownView:
         self.camera = external[0]
         self.env = env
         self.seconds = 0.0
-        self._renderer = MultiCameraRenderer(env.model, [self.camera], side, side)
+        # Without multisampling: on Mesa's CPU driver 4x MSAA (the scene's offsamples) about doubles the
+        # cost of this view, and the mosaic scales it up anyway. Only this renderer's context is affected:
+        # offsamples is read when a context is made.
+        quality = env.model.vis.quality
+        samples, quality.offsamples = quality.offsamples, 0
+        try:
+            self._renderer = MultiCameraRenderer(env.model, [self.camera], side, side)
+        finally:
+            quality.offsamples = samples
 
     def render(self) -> np.ndarray:
         start = time.perf_counter()
