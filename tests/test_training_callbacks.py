@@ -70,6 +70,7 @@ def test_epoch_line_reports_loss_rate_and_time_left():
     Trainer.global_step = 10
     line.on_train_epoch_start(Trainer, None)
     Trainer.global_step = 20
+    line.on_train_batch_end(Trainer, None, None, None, 9)
     line.on_train_epoch_end(Trainer, None)
     text = out.getvalue()
     assert text.startswith("epoch 2/4  step 20  loss 0.5000  val loss 0.2500") and "steps/s" in text

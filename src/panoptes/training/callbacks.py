@@ -36,22 +36,26 @@ class EpochLine(Callback):
     def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = stream or sys.stderr
         self._fit_start = 0.0
-        self._epoch_start = 0.0
+        self._epoch_start = self._last_batch = 0.0
         self._epoch_step0 = 0
 
     def on_train_start(self, trainer, pl_module) -> None:
         self._fit_start = time.perf_counter()
 
     def on_train_epoch_start(self, trainer, pl_module) -> None:
-        self._epoch_start = time.perf_counter()
+        self._epoch_start = self._last_batch = time.perf_counter()
         self._epoch_step0 = trainer.global_step
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self._last_batch = time.perf_counter()  # steps/s counts training, not validation or closed-loop eval
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         if not trainer.is_global_zero:
             return
         now = time.perf_counter()
         steps = trainer.global_step - self._epoch_step0
-        rate = steps / (now - self._epoch_start) if now > self._epoch_start else 0.0
+        busy = self._last_batch - self._epoch_start
+        rate = steps / busy if busy > 0 else 0.0
         m = trainer.callback_metrics
         parts = [f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}", f"step {trainer.global_step}"]
         for key, label in (("train/loss_epoch", "loss"), ("val/loss", "val loss"), ("eval/score", "closed-loop")):
