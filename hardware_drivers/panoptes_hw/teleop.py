@@ -28,7 +28,14 @@ from panoptes.data.writer import ShardWriter
 from panoptes.runtime.interfaces import Clock, FrameSource
 from panoptes_hw.config import TeleopConfig
 from panoptes_hw.dynamixel.arm import DynamixelArm
-from panoptes_hw.dynamixel.errors import CalibrationError, ServoFault
+from panoptes_hw.dynamixel.bus import COMM_TX_FAIL
+from panoptes_hw.dynamixel.errors import (
+    CalibrationError,
+    CommunicationError,
+    DynamixelError,
+    ServoFault,
+    ServoFaultError,
+)
 from panoptes_hw.episodes import EpisodeStream
 
 logger = logging.getLogger(__name__)
@@ -46,7 +53,7 @@ class SessionState(StrEnum):
     IDLE = "idle"  # tracking, not recording
     RECORDING = "recording"
     PENDING = "pending"  # an episode stopped by a fault or an interrupt: save or discard it
-    FAULTED = "faulted"  # a follower servo reports a hardware error; tracking stopped
+    FAULTED = "faulted"  # a follower servo reports a hardware error, or a servo went silent; tracking stopped
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -112,6 +119,7 @@ class TeleopSession:
         self._last_frames: list = []
         self._hot: tuple[int, ...] = ()
         self._leader_faults: tuple[ServoFault, ...] = ()
+        self._silent: dict[str, tuple[int, ...]] = {}  # arm name -> servos that stopped answering
 
     # ---- episode bookkeeping (the writer thread does the encoding) ------------------------------
     @property
@@ -126,6 +134,8 @@ class TeleopSession:
         episode_id = self.episodes.start()
         self._episode_t0 = self.clock.now()
         self.state = SessionState.RECORDING
+        for arm in (self.leader, self.follower):
+            arm.new_episode()  # supply-voltage warnings come once per episode
         self._message = f"recording {episode_id}"
         logger.info("recording episode %s", episode_id)
 
@@ -186,7 +196,9 @@ class TeleopSession:
                 if not self._handle_events():
                     break
                 if self.state is not SessionState.FAULTED:
-                    self._control_tick(record=tick % obs_every == 0)
+                    self._guarded(self._control_tick, tick % obs_every == 0)
+                elif self._silent and tick % 3 == 0:
+                    self._guarded(self._probe_silent)
                 if tick % 3 == 0:
                     self._publish_status()
                 tick += 1
@@ -219,7 +231,7 @@ class TeleopSession:
                 if self.state in (SessionState.RECORDING, SessionState.PENDING):
                     self.state = SessionState.IDLE
             elif event is TeleopEvent.RECOVER and self.state is SessionState.FAULTED:
-                self._recover()
+                self._guarded(self._recover)
             else:
                 self._message = f"{event.value} does nothing while {self.state.value}"
             self._publish_status()
@@ -256,6 +268,67 @@ class TeleopSession:
         elif record:
             self._last_frames = self.cameras.latest_frames()
 
+    def _guarded(self, step: Callable, *args) -> None:
+        """Run one step of the loop; a servo that stops answering or a recovery that fails leaves the
+        session FAULTED (nothing is commanded) instead of ending it. A vanished adapter ends it."""
+        try:
+            step(*args)
+        except CommunicationError as e:
+            if e.result == COMM_TX_FAIL and "serial port is gone" in str(e):
+                raise
+            self._on_silent(e)
+        except DynamixelError as e:  # a reboot that did not clear the fault, a setting that did not stick
+            if isinstance(e, ServoFaultError):
+                self._faults = e.faults
+            self.state = SessionState.FAULTED
+            self.summary.faults.append(str(e))
+            logger.error("%s", e)
+            self._message = f"still faulted: {e}. Press r to try again"
+        except TimeoutError as e:  # the slow approach after a recovery did not arrive
+            self.state = SessionState.FAULTED
+            self._message = f"still faulted: {e}. Press r to try again"
+
+    def _on_silent(self, error: CommunicationError) -> None:
+        arm = next(
+            (a for a in (self.follower, self.leader) if f"on {a.config.port} failed" in str(error)), self.follower
+        )
+        ids = tuple(error.servo_ids)
+        if self._silent.get(arm.config.name) != ids:
+            text = f"{arm.config.name} servos {list(ids)} do not answer: {error}"
+            self.summary.faults.append(text)
+            logger.error(text)
+        self._silent[arm.config.name] = ids
+        self.state = SessionState.FAULTED
+        self._message = (
+            f"{arm.config.name} servos {list(ids)} do not answer: tracking stopped; it resumes when they answer "
+            "(check the cable)"
+            + ("; the episode is pending: stop saves it, discard drops it" if self.episodes.open else "")
+        )
+
+    def _probe_silent(self) -> None:
+        """While servos are silent: read both arms; once every servo answers, resume slowly."""
+        follower = self.follower.read_state()
+        self.leader.read_state()
+        if follower.faults:
+            self._silent = {}
+            self._on_fault(follower.faults)
+            return
+        names = ", ".join(f"{k} servos {list(v)}" for k, v in self._silent.items())
+        if self.episodes.open:
+            self._message = f"{names} answer again; save or discard the pending episode to resume"
+            return
+        self._resume(f"{names} answer again; tracking again")
+
+    def _resume(self, message: str) -> None:
+        if not self.follower.torque_enabled:
+            self.follower.enable_torque()
+        # From where the follower is now, slowly, toward where the leader is now.
+        self.follower.approach(lambda: self.leader.read_joints().position, self.clock)
+        self._faults = ()
+        self._silent = {}
+        self.state = SessionState.IDLE
+        self._message = message
+
     def _on_fault(self, faults: tuple[ServoFault, ...]) -> None:
         self._faults = faults
         text = [f"{f.describe()}: {f.advice()}" for f in faults]
@@ -271,13 +344,12 @@ class TeleopSession:
         if self.episodes.open:
             self._message = "save or discard the pending episode before recovering"
             return
+        if self._silent and not self._faults:
+            self._probe_silent()  # nothing to reboot: resume if they answer again
+            return
         ids = tuple(f.servo_id for f in self._faults)
         self.follower.reboot_and_resume(self.clock, ids)
-        # Resume from where the follower is now, slowly, toward where the leader is now.
-        self.follower.approach(lambda: self.leader.read_joints().position, self.clock)
-        self._faults = ()
-        self.state = SessionState.IDLE
-        self._message = f"rebooted servos {list(ids)}; tracking again"
+        self._resume(f"rebooted servos {list(ids)}; tracking again")
 
     def _publish_status(self) -> None:
         if self.on_status is None:
@@ -300,7 +372,8 @@ class TeleopSession:
                 episodes_discarded=len(self.summary.discarded),
                 cameras=cams,
                 faults=tuple(f.describe() for f in self._faults)
-                + tuple(f"leader {f.describe()}" for f in self._leader_faults),
+                + tuple(f"leader {f.describe()}" for f in self._leader_faults)
+                + tuple(f"{arm} servos {list(ids)} do not answer" for arm, ids in self._silent.items()),
                 hot_servos=self._hot,
                 message=self._message,
             )

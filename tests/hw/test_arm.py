@@ -48,7 +48,7 @@ def test_setup_value_that_does_not_stick_raises(chain, robot, sysfs):
         return 0 if address == 84 else original(address, data)
 
     servo.write = ignore_gains
-    with pytest.raises(SetupError, match=r"servo 3 position_p_gain: wrote 600, read back 400"):
+    with pytest.raises(SetupError, match=r"servo 3 position_p_gain: wrote 600, read back 1100"):
         make_arm(chain.port, robot, sysfs).connect()
 
 
@@ -131,17 +131,23 @@ class _nothing:
         return False
 
 
-def test_faults_report_servo_temperature_and_voltage(chain, arm):
+def test_faults_report_servo_temperature_and_voltage(chain, arm, caplog):
     arm.enable_torque()
     chain.set_temperature(3, 75)
     chain.set_input_voltage(5, 3.1)
     chain.set_overload(7)
-    state = arm.read_state()
+    with caplog.at_level(logging.WARNING):
+        state = arm.read_state()
+        arm.read_state()
     by_id = {f.servo_id: f for f in state.faults}
-    assert set(by_id) == {3, 5, 7}
+    assert set(by_id) == {3, 7}  # factory Shutdown (52) does not latch an input-voltage error...
     assert by_id[3].describe() == "servo 3 (joint3): overheating (temperature 75 °C, limit 70 °C)"
-    assert "input voltage 3.1 V, allowed 3.5-7.0 V" in by_id[5].describe()
     assert "overload" in by_id[7].describe()
+    # ...so the driver compares Present Input Voltage with the limits itself, and says so once
+    assert arm.voltage_out_of_range == ((5, 3.1, 3.5, 7.0),)
+    warnings = [r.getMessage() for r in caplog.records if "input voltage" in r.getMessage()]
+    assert warnings == ["arm follower: servo 5 (joint5) input voltage 3.1 V is outside its limits 3.5-7.0 V; "
+                        "check the power supply"]  # fmt: skip
     assert 3 in state.hot
     with pytest.raises(ServoFaultError, match="servo 3 .*overheating.*cool"):
         arm.read_joints()
@@ -203,4 +209,14 @@ def test_an_unplugged_adapter_is_a_communication_error_and_exit_still_works(robo
     with pytest.raises(TorqueOffError, match=r"servos \[0, 1, 2, 3, 4, 5, 6, 7, 8\].*serial port is gone") as e:
         arm.disconnect()  # the torque cannot be confirmed off: it says so, naming every servo
     assert e.value.servo_ids == tuple(range(9))
+    assert not arm.bus.connected
+
+
+def test_nothing_answering_names_the_port_and_the_baud_rate(chain, robot, sysfs):
+    for i in range(9):
+        chain.silence(i)
+    arm = make_arm(chain.port, robot, sysfs, retries=0)
+    with pytest.raises(SetupError, match=rf"nothing answered on {chain.port} at 4000000 bit/s.*powered") as e:
+        arm.connect()
+    assert "servo 0" not in str(e.value)
     assert not arm.bus.connected

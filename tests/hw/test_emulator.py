@@ -124,3 +124,86 @@ def test_injected_timeouts_crc_errors_and_silence(chain, port, ph):
     chain.silence(3, False)
     assert ping_after_fault(ph, port, 3) == sdk.COMM_SUCCESS
     assert chain.log.dropped == 1 and chain.log.corrupted == 1
+
+
+# The XC330-M288-T page of the ROBOTIS e-Manual (emanual.robotis.com/docs/en/dxl/x/xc330-m288/):
+# register -> (address, size, access, initial value or None where it gives none, range low, high).
+E_MANUAL_XC330_M288 = {
+    Reg.MODEL_NUMBER: (0, 2, "R", 1240, None, None),
+    Reg.MODEL_INFORMATION: (2, 4, "R", None, None, None),
+    Reg.FIRMWARE_VERSION: (6, 1, "R", None, None, None),
+    Reg.ID: (7, 1, "RW", 1, 0, 252),
+    Reg.BAUD_RATE: (8, 1, "RW", 1, 0, 6),
+    Reg.RETURN_DELAY_TIME: (9, 1, "RW", 250, 0, 254),
+    Reg.DRIVE_MODE: (10, 1, "RW", 0, 0, 5),
+    Reg.OPERATING_MODE: (11, 1, "RW", 3, 0, 16),
+    Reg.SECONDARY_ID: (12, 1, "RW", 255, 0, 252),
+    Reg.PROTOCOL_TYPE: (13, 1, "RW", 2, 2, 22),
+    Reg.HOMING_OFFSET: (20, 4, "RW", 0, -1_044_479, 1_044_479),
+    Reg.MOVING_THRESHOLD: (24, 4, "RW", 10, 0, 1023),
+    Reg.TEMPERATURE_LIMIT: (31, 1, "RW", 70, 0, 100),
+    Reg.MAX_VOLTAGE_LIMIT: (32, 2, "RW", 70, 31, 70),
+    Reg.MIN_VOLTAGE_LIMIT: (34, 2, "RW", 35, 31, 70),
+    Reg.PWM_LIMIT: (36, 2, "RW", 885, 0, 885),
+    Reg.CURRENT_LIMIT: (38, 2, "RW", 2352, 0, 2352),
+    Reg.VELOCITY_LIMIT: (44, 4, "RW", 350, 0, 2047),
+    Reg.MAX_POSITION_LIMIT: (48, 4, "RW", 4095, 0, 4095),
+    Reg.MIN_POSITION_LIMIT: (52, 4, "RW", 0, 0, 4095),
+    Reg.STARTUP_CONFIGURATION: (60, 1, "RW", 0, 0, 3),
+    Reg.PWM_SLOPE: (62, 1, "RW", 140, 1, 255),
+    Reg.SHUTDOWN: (63, 1, "RW", 52, None, None),
+    Reg.TORQUE_ENABLE: (64, 1, "RW", 0, 0, 1),
+    Reg.LED: (65, 1, "RW", 0, 0, 1),
+    Reg.STATUS_RETURN_LEVEL: (68, 1, "RW", 2, 0, 2),
+    Reg.REGISTERED_INSTRUCTION: (69, 1, "R", 0, None, None),
+    Reg.HARDWARE_ERROR_STATUS: (70, 1, "R", 0, None, None),
+    Reg.VELOCITY_I_GAIN: (76, 2, "RW", 1600, 0, 16383),
+    Reg.VELOCITY_P_GAIN: (78, 2, "RW", 50, 0, 16383),
+    Reg.POSITION_D_GAIN: (80, 2, "RW", 500, 0, 16383),
+    Reg.POSITION_I_GAIN: (82, 2, "RW", 0, 0, 16383),
+    Reg.POSITION_P_GAIN: (84, 2, "RW", 1100, 0, 16383),
+    Reg.FEEDFORWARD_2ND_GAIN: (88, 2, "RW", 0, 0, 16383),
+    Reg.FEEDFORWARD_1ST_GAIN: (90, 2, "RW", 0, 0, 16383),
+    Reg.BUS_WATCHDOG: (98, 1, "RW", 0, 0, 127),
+    Reg.GOAL_PWM: (100, 2, "RW", None, None, None),
+    Reg.GOAL_CURRENT: (102, 2, "RW", None, None, None),
+    Reg.GOAL_VELOCITY: (104, 4, "RW", None, None, None),
+    Reg.PROFILE_ACCELERATION: (108, 4, "RW", 0, 0, 32767),
+    Reg.PROFILE_VELOCITY: (112, 4, "RW", 0, 0, 32767),
+    Reg.GOAL_POSITION: (116, 4, "RW", None, None, None),
+    Reg.REALTIME_TICK: (120, 2, "R", None, None, None),
+    Reg.MOVING: (122, 1, "R", 0, None, None),
+    Reg.MOVING_STATUS: (123, 1, "R", 0, None, None),
+    Reg.PRESENT_PWM: (124, 2, "R", None, None, None),
+    Reg.PRESENT_CURRENT: (126, 2, "R", None, None, None),
+    Reg.PRESENT_VELOCITY: (128, 4, "R", None, None, None),
+    Reg.PRESENT_POSITION: (132, 4, "R", None, None, None),
+    Reg.VELOCITY_TRAJECTORY: (136, 4, "R", None, None, None),
+    Reg.POSITION_TRAJECTORY: (140, 4, "R", None, None, None),
+    Reg.PRESENT_INPUT_VOLTAGE: (144, 2, "R", None, None, None),
+    Reg.PRESENT_TEMPERATURE: (146, 1, "R", None, None, None),
+    Reg.BACKUP_READY: (147, 1, "R", None, None, None),
+}
+
+
+def test_control_table_is_the_e_manuals():
+    assert set(TABLE.registers) == set(E_MANUAL_XC330_M288)
+    for reg, (address, size, access, initial, low, high) in E_MANUAL_XC330_M288.items():
+        r = TABLE[reg]
+        assert (r.address, r.size, r.access.value) == (address, size, access), reg
+        if initial is not None:
+            assert r.initial == initial, reg
+        if low is not None:
+            assert r.check(low) and r.check(high), reg
+            assert not r.check(low - 1) and not r.check(high + 1), reg
+    assert [v for v in range(0, 30) if TABLE[Reg.PROTOCOL_TYPE].check(v)] == [2, 20, 21, 22]
+    assert [v for v in range(0, 30) if TABLE[Reg.OPERATING_MODE].check(v)] == [0, 1, 3, 4, 5, 16]
+
+
+def test_goal_current_is_bounded_by_the_current_limit(chain, port, ph):
+    goal = TABLE[Reg.GOAL_CURRENT].address
+    assert ph.write2ByteTxRx(port, 1, goal, 2352) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write2ByteTxRx(port, 1, goal, 2353)[1] == 6  # data limit error
+    assert ph.write2ByteTxRx(port, 1, TABLE[Reg.CURRENT_LIMIT].address, 1000) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write2ByteTxRx(port, 1, goal, (-1001) & 0xFFFF)[1] == 6
+    assert ph.write2ByteTxRx(port, 1, goal, (-1000) & 0xFFFF) == (sdk.COMM_SUCCESS, 0)

@@ -4,6 +4,7 @@ pipeline reading the episode back."""
 
 from __future__ import annotations
 
+import logging
 import math
 import subprocess
 import sys
@@ -224,3 +225,48 @@ def test_a_crash_mid_episode_never_corrupts_earlier_episodes(robot, tmp_path):
     assert [e.id for e in writer.entries] == ["ep000000"]
     assert not list(root.glob(".*.tmp"))  # the half episode is gone
     assert validate_dataset(root, robot).ok
+
+
+def test_r_while_hot_and_a_silent_servo_keep_the_session_faulted_then_resume(robot, sysfs, tmp_path, caplog):
+    with Rig(robot, sysfs, tmp_path / "demos") as rig:
+        session = rig.session()
+        session.prepare()
+        thread = threading.Thread(target=session.run, daemon=True)
+        thread.start()
+        fc = rig.follower_chain
+        fc.set_temperature(2, 78)
+        wait_for(lambda: session.state is SessionState.FAULTED)
+        session.events.put(TeleopEvent.RECOVER)  # still hot: the reboot does not clear it
+        wait_for(lambda: "still faulted" in session._message and fc.log.reboots)
+        assert session.state is SessionState.FAULTED and thread.is_alive()
+        goals = len(fc.log.goal_writes)
+        time.sleep(0.3)
+        assert len(fc.log.goal_writes) == goals  # nothing moves while faulted
+        fc.set_temperature(2, 40)
+        session.events.put(TeleopEvent.RECOVER)  # pressed again later, cooled: tracking again
+        wait_for(lambda: session.state is SessionState.IDLE)
+        assert len(fc.log.reboots) == 2
+
+        fc.silence(6)  # a loose cable
+        wait_for(lambda: session.state is SessionState.FAULTED)
+        assert any("servos [6] do not answer" in f for f in session.summary.faults) and thread.is_alive()
+        fc.silence(6, False)  # it answers again: the session resumes by itself
+        wait_for(lambda: session.state is SessionState.IDLE)
+        assert "answer again" in session._message
+
+        with caplog.at_level(logging.WARNING, logger="panoptes_hw"):
+            session.events.put(TeleopEvent.START)
+            wait_for(lambda: session.episode_steps >= 2)
+            fc.set_input_voltage(4, 7.6)  # above Max Voltage Limit; factory Shutdown latches nothing
+            wait_for(lambda: session.episode_steps >= 8)
+            session.events.put(TeleopEvent.STOP)
+            wait_for(lambda: len(session.summary.saved) == 1)
+            session.events.put(TeleopEvent.START)  # a new episode: the warning comes once more
+            wait_for(lambda: session.episode_steps >= 3)
+            session.events.put(TeleopEvent.QUIT)
+            thread.join(timeout=10)
+        warnings = [r.getMessage() for r in caplog.records if "input voltage" in r.getMessage()]
+        assert warnings.count("arm follower: servo 4 (joint4) input voltage 7.6 V is outside its limits 3.5-7.0 V; "
+                              "check the power supply") == 2, warnings  # fmt: skip
+        assert session.state is not SessionState.FAULTED  # a warning, not a fault
+    session.close()

@@ -129,6 +129,8 @@ class DynamixelArm:
         self._temperature_limit = np.full(len(config.ids), 70.0)
         self._voltage_range = np.tile([0.0, 100.0], (len(config.ids), 1))
         self._position_range = (0, self.table.ticks_per_turn - 1)
+        self._voltage_warned: set[int] = set()
+        self.voltage_out_of_range: tuple[tuple[int, float, float, float], ...] = ()  # (id, V, min V, max V)
 
     # ---- lifecycle ----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -234,6 +236,13 @@ class DynamixelArm:
                 continue
             if model != self.table.model_number:
                 wrong.append(f"servo {i} is model number {model}")
+        if len(missing) == len(self.config.ids):
+            raise SetupError(
+                f"arm {self.config.name!r}: nothing answered on {self.config.port} at {self.config.baudrate} bit/s "
+                f"(pinged ids {list(self.config.ids)}). Check that the arm is powered, that its cable is in the "
+                "adapter, that this port is the arm's adapter (see /dev/serial/by-id), and that the servos are "
+                "set to this baud rate and these ids (ROBOTIS Dynamixel Wizard can scan for them)."
+            )
         if missing or wrong:
             parts = []
             if missing:
@@ -326,6 +335,7 @@ class DynamixelArm:
             if errors[k]
         )
         hot = tuple(i for k, i in enumerate(ids) if temperature[k] >= self.config.temperature_warning_c)
+        self._check_voltage(voltage)
         return ArmState(
             timestamp=(t0 + t1) / 2,
             ticks=ticks,
@@ -338,6 +348,29 @@ class DynamixelArm:
             faults=faults,
             hot=hot,
         )
+
+    def _check_voltage(self, voltage: np.ndarray) -> None:
+        """Present Input Voltage against the Min/Max Voltage Limit read at set-up (and after each
+        reboot), every cycle: the factory Shutdown setting does not latch a voltage error, so nothing
+        else would say it. Once per servo per episode (``new_episode``)."""
+        lo, hi = self._voltage_range[:, 0], self._voltage_range[:, 1]
+        out = np.flatnonzero((voltage < lo - 1e-6) | (voltage > hi + 1e-6))
+        for k in out:
+            servo_id = self.config.ids[k]
+            if servo_id in self._voltage_warned:
+                continue
+            self._voltage_warned.add(servo_id)
+            logger.warning(
+                "arm %s: servo %d (%s) input voltage %.1f V is outside its limits %.1f-%.1f V; check the power supply",
+                self.config.name, servo_id, self.joint_names[k], voltage[k], lo[k], hi[k],
+            )  # fmt: skip
+        self.voltage_out_of_range = tuple(
+            (self.config.ids[k], float(voltage[k]), float(lo[k]), float(hi[k])) for k in out
+        )
+
+    def new_episode(self) -> None:
+        """Warnings that come once per episode may come again."""
+        self._voltage_warned.clear()
 
     def read_joints(self) -> JointState:
         """``JointSource``: model radians. A servo with a hardware error raises ``ServoFaultError``."""

@@ -1,9 +1,9 @@
 """Dynamixel control tables as data, register names as constants.
 
-Addresses, sizes and units are the X-series Protocol 2.0 layout from ROBOTIS's e-Manual (the table
-robot.md lists for the XC330, checked against the e-Manual's X-series control table). The
-``initial`` values are the factory defaults the emulator boots with; the driver writes every value
-it depends on and reads it back, so a default that differs on a real servo does no harm.
+Addresses, sizes, access, initial values and ranges are the model's page of ROBOTIS's e-Manual
+(checked row by row; see each model's docstring). The emulator boots with the ``initial`` values
+and checks writes against the ranges; the driver writes every value it depends on and reads it
+back, so a default that differs on a real servo does no harm.
 
 More models register through ``control_tables`` (entry-point group ``panoptes.dynamixel_models``).
 """
@@ -42,6 +42,7 @@ class Reg(StrEnum):
     MAX_POSITION_LIMIT = "max_position_limit"
     MIN_POSITION_LIMIT = "min_position_limit"
     STARTUP_CONFIGURATION = "startup_configuration"
+    PWM_SLOPE = "pwm_slope"
     SHUTDOWN = "shutdown"
     TORQUE_ENABLE = "torque_enable"
     LED = "led"
@@ -73,6 +74,7 @@ class Reg(StrEnum):
     POSITION_TRAJECTORY = "position_trajectory"
     PRESENT_INPUT_VOLTAGE = "present_input_voltage"
     PRESENT_TEMPERATURE = "present_temperature"
+    BACKUP_READY = "backup_ready"
 
 
 class Access(StrEnum):
@@ -112,6 +114,7 @@ class Register:
     valid: tuple[int, ...] | None = None  # a closed set of legal values
     low: int | None = None  # legal range, inclusive
     high: int | None = None
+    bound: Reg | None = None  # the value must also lie within +-(this register's value): Goal Current etc.
 
     def __post_init__(self) -> None:
         if self.size not in (1, 2, 4):
@@ -189,59 +192,67 @@ def _table(model: str, model_number: int, rows: list[tuple], **units) -> Control
 
 
 _SIGNED = {"signed": True}
-_X_BAUD_RATES = {9600: 0, 57600: 1, 115200: 2, 1_000_000: 3, 2_000_000: 4, 3_000_000: 5, 4_000_000: 6, 4_500_000: 7}
+_GAIN = {"low": 0, "high": 16383}
+_XC330_BAUD_RATES = {9600: 0, 57600: 1, 115200: 2, 1_000_000: 3, 2_000_000: 4, 3_000_000: 5, 4_000_000: 6}
+EXTENDED_POSITION_RANGE = 1_048_575  # Goal Position in extended and current-based position modes: +-256 rev
 
 control_tables: Registry = Registry("dynamixel_models", "Dynamixel model")
 
 
 @control_tables.register("XC330-M288-T")
 def xc330_m288_t() -> ControlTable:
-    """XC330-M288-T (model number 1240). Initial values of the voltage and current limits are the
-    e-Manual's XC330 defaults as we read them (3.5-7.0 V, 1750 mA): check them on your servos with
-    the ROBOTIS Dynamixel Wizard before relying on them."""
+    """XC330-M288-T (model number 1240), every row as the ROBOTIS e-Manual gives it
+    (https://emanual.robotis.com/docs/en/dxl/x/xc330-m288/, source docs/en/dxl/x/xc330-m288.md in
+    github.com/ROBOTIS-GIT/emanual): address, size, access, initial value and range. Goal PWM,
+    Current and Velocity are bounded by PWM Limit, Current Limit and Velocity Limit (``bound``); Goal
+    Position by the position limits in position mode and by +-1,048,575 in the extended and
+    current-based position modes (the emulator applies both). The e-Manual gives no initial value
+    for the goal and present registers: the ones here are what the emulator boots with. Indirect
+    Address/Data (168-227) are not listed (the driver does not use them)."""
     rows = [
         # name, address, size, access, eeprom, initial[, checks]
         (Reg.MODEL_NUMBER, 0, 2, "R", True, 1240),
         (Reg.MODEL_INFORMATION, 2, 4, "R", True, 0),
         (Reg.FIRMWARE_VERSION, 6, 1, "R", True, 52),
         (Reg.ID, 7, 1, "RW", True, 1, {"low": 0, "high": 252}),
-        (Reg.BAUD_RATE, 8, 1, "RW", True, 1, {"valid": tuple(_X_BAUD_RATES.values())}),
+        (Reg.BAUD_RATE, 8, 1, "RW", True, 1, {"low": 0, "high": 6}),
         (Reg.RETURN_DELAY_TIME, 9, 1, "RW", True, 250, {"low": 0, "high": 254}),  # unit 2 us
-        (Reg.DRIVE_MODE, 10, 1, "RW", True, 0),
+        (Reg.DRIVE_MODE, 10, 1, "RW", True, 0, {"low": 0, "high": 5}),
         (Reg.OPERATING_MODE, 11, 1, "RW", True, 3, {"valid": tuple(int(m) for m in OperatingMode)}),
-        (Reg.SECONDARY_ID, 12, 1, "RW", True, 255),
-        (Reg.PROTOCOL_TYPE, 13, 1, "RW", True, 2, {"valid": (1, 2)}),
-        (Reg.HOMING_OFFSET, 20, 4, "RW", True, 0, _SIGNED),
-        (Reg.MOVING_THRESHOLD, 24, 4, "RW", True, 10),
+        (Reg.SECONDARY_ID, 12, 1, "RW", True, 255, {"low": 0, "high": 252}),  # initial 255: not in use
+        (Reg.PROTOCOL_TYPE, 13, 1, "RW", True, 2, {"valid": (2, 20, 21, 22)}),  # 2.0, S.BUS, iBUS, RC-PWM
+        (Reg.HOMING_OFFSET, 20, 4, "RW", True, 0, {"signed": True, "low": -1_044_479, "high": 1_044_479}),
+        (Reg.MOVING_THRESHOLD, 24, 4, "RW", True, 10, {"low": 0, "high": 1023}),  # 0.229 rpm
         (Reg.TEMPERATURE_LIMIT, 31, 1, "RW", True, 70, {"low": 0, "high": 100}),  # degC
-        (Reg.MAX_VOLTAGE_LIMIT, 32, 2, "RW", True, 70),  # 0.1 V
-        (Reg.MIN_VOLTAGE_LIMIT, 34, 2, "RW", True, 35),
-        (Reg.PWM_LIMIT, 36, 2, "RW", True, 885, {"low": 0, "high": 885}),
-        (Reg.CURRENT_LIMIT, 38, 2, "RW", True, 1750),
-        (Reg.VELOCITY_LIMIT, 44, 4, "RW", True, 445),
+        (Reg.MAX_VOLTAGE_LIMIT, 32, 2, "RW", True, 70, {"low": 31, "high": 70}),  # 0.1 V
+        (Reg.MIN_VOLTAGE_LIMIT, 34, 2, "RW", True, 35, {"low": 31, "high": 70}),
+        (Reg.PWM_LIMIT, 36, 2, "RW", True, 885, {"low": 0, "high": 885}),  # 0.113 %
+        (Reg.CURRENT_LIMIT, 38, 2, "RW", True, 2352, {"low": 0, "high": 2352}),  # 1 mA
+        (Reg.VELOCITY_LIMIT, 44, 4, "RW", True, 350, {"low": 0, "high": 2047}),  # 0.229 rpm
         (Reg.MAX_POSITION_LIMIT, 48, 4, "RW", True, 4095, {"low": 0, "high": 4095}),
         (Reg.MIN_POSITION_LIMIT, 52, 4, "RW", True, 0, {"low": 0, "high": 4095}),
-        (Reg.STARTUP_CONFIGURATION, 60, 1, "RW", True, 0),
-        (Reg.SHUTDOWN, 63, 1, "RW", True, 0x34),  # overload | electrical shock | overheating
+        (Reg.STARTUP_CONFIGURATION, 60, 1, "RW", True, 0, {"low": 0, "high": 3}),  # bits 0-1
+        (Reg.PWM_SLOPE, 62, 1, "RW", True, 140, {"low": 1, "high": 255}),  # 1.977 mV/ms
+        (Reg.SHUTDOWN, 63, 1, "RW", True, 52),  # 0x34: overload | electrical shock | overheating
         (Reg.TORQUE_ENABLE, 64, 1, "RW", False, 0, {"valid": (0, 1)}),
         (Reg.LED, 65, 1, "RW", False, 0, {"valid": (0, 1)}),
         (Reg.STATUS_RETURN_LEVEL, 68, 1, "RW", False, 2, {"valid": (0, 1, 2)}),
         (Reg.REGISTERED_INSTRUCTION, 69, 1, "R", False, 0),
         (Reg.HARDWARE_ERROR_STATUS, 70, 1, "R", False, 0),
-        (Reg.VELOCITY_I_GAIN, 76, 2, "RW", False, 1000, {"low": 0, "high": 16383}),
-        (Reg.VELOCITY_P_GAIN, 78, 2, "RW", False, 100, {"low": 0, "high": 16383}),
-        (Reg.POSITION_D_GAIN, 80, 2, "RW", False, 0, {"low": 0, "high": 16383}),
-        (Reg.POSITION_I_GAIN, 82, 2, "RW", False, 0, {"low": 0, "high": 16383}),
-        (Reg.POSITION_P_GAIN, 84, 2, "RW", False, 400, {"low": 0, "high": 16383}),
-        (Reg.FEEDFORWARD_2ND_GAIN, 88, 2, "RW", False, 0),
-        (Reg.FEEDFORWARD_1ST_GAIN, 90, 2, "RW", False, 0),
-        (Reg.BUS_WATCHDOG, 98, 1, "RW", False, 0),
-        (Reg.GOAL_PWM, 100, 2, "RW", False, 885, _SIGNED),
-        (Reg.GOAL_CURRENT, 102, 2, "RW", False, 1750, {"signed": True, "low": -1750, "high": 1750}),
-        (Reg.GOAL_VELOCITY, 104, 4, "RW", False, 0, _SIGNED),
-        (Reg.PROFILE_ACCELERATION, 108, 4, "RW", False, 0),
-        (Reg.PROFILE_VELOCITY, 112, 4, "RW", False, 0),
-        (Reg.GOAL_POSITION, 116, 4, "RW", False, 2048, _SIGNED),
+        (Reg.VELOCITY_I_GAIN, 76, 2, "RW", False, 1600, _GAIN),
+        (Reg.VELOCITY_P_GAIN, 78, 2, "RW", False, 50, _GAIN),
+        (Reg.POSITION_D_GAIN, 80, 2, "RW", False, 500, _GAIN),
+        (Reg.POSITION_I_GAIN, 82, 2, "RW", False, 0, _GAIN),
+        (Reg.POSITION_P_GAIN, 84, 2, "RW", False, 1100, _GAIN),
+        (Reg.FEEDFORWARD_2ND_GAIN, 88, 2, "RW", False, 0, _GAIN),
+        (Reg.FEEDFORWARD_1ST_GAIN, 90, 2, "RW", False, 0, _GAIN),
+        (Reg.BUS_WATCHDOG, 98, 1, "RW", False, 0, {"low": 0, "high": 127}),  # 20 ms; 0 disables it
+        (Reg.GOAL_PWM, 100, 2, "RW", False, 885, {"signed": True, "bound": Reg.PWM_LIMIT}),
+        (Reg.GOAL_CURRENT, 102, 2, "RW", False, 2352, {"signed": True, "bound": Reg.CURRENT_LIMIT}),
+        (Reg.GOAL_VELOCITY, 104, 4, "RW", False, 0, {"signed": True, "bound": Reg.VELOCITY_LIMIT}),
+        (Reg.PROFILE_ACCELERATION, 108, 4, "RW", False, 0, {"low": 0, "high": 32767}),
+        (Reg.PROFILE_VELOCITY, 112, 4, "RW", False, 0, {"low": 0, "high": 32767}),
+        (Reg.GOAL_POSITION, 116, 4, "RW", False, 2048, _SIGNED),  # range by mode: see the docstring
         (Reg.REALTIME_TICK, 120, 2, "R", False, 0),
         (Reg.MOVING, 122, 1, "R", False, 0),
         (Reg.MOVING_STATUS, 123, 1, "R", False, 0),
@@ -253,6 +264,7 @@ def xc330_m288_t() -> ControlTable:
         (Reg.POSITION_TRAJECTORY, 140, 4, "R", False, 0, _SIGNED),
         (Reg.PRESENT_INPUT_VOLTAGE, 144, 2, "R", False, 50),  # 0.1 V
         (Reg.PRESENT_TEMPERATURE, 146, 1, "R", False, 30),  # degC
+        (Reg.BACKUP_READY, 147, 1, "R", False, 0),
     ]
     return _table(
         "XC330-M288-T",
@@ -261,7 +273,7 @@ def xc330_m288_t() -> ControlTable:
         velocity_unit_rpm=0.229,
         current_unit_ma=1.0,
         voltage_unit_v=0.1,
-        baud_rates=_X_BAUD_RATES,
+        baud_rates=_XC330_BAUD_RATES,
     )
 
 

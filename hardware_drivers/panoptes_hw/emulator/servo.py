@@ -1,8 +1,9 @@
 """One emulated XC330 servo: a control-table memory built from the model's table (data, not code),
 a first-order position response with torque on, a "hand" that moves it with torque off, and the
 firmware's fault rules: Overheating above Temperature Limit, Input Voltage outside the voltage
-limits, injected Overload; a bit also set in Shutdown (63) turns the torque off until a reboot,
-and EEPROM registers are locked while the torque is on."""
+limits, injected Overload; only the errors selected in Shutdown (63) latch in Hardware Error
+Status, and they turn the torque off until a reboot; EEPROM registers are locked while the torque
+is on."""
 
 from __future__ import annotations
 
@@ -10,7 +11,13 @@ import math
 import time
 from dataclasses import dataclass
 
-from panoptes_hw.dynamixel.control_table import ControlTable, HardwareError, Reg
+from panoptes_hw.dynamixel.control_table import (
+    EXTENDED_POSITION_RANGE,
+    ControlTable,
+    HardwareError,
+    OperatingMode,
+    Reg,
+)
 from panoptes_hw.emulator.protocol import ALERT, StatusError
 
 
@@ -73,14 +80,18 @@ class EmulatedServo:
         dt = max(0.0, now - self._t_last)
         self._t_last = now
         t = self.table
+        detected = HardwareError(0)
         if self.temperature > self._get(Reg.TEMPERATURE_LIMIT):
-            self.hardware_error |= HardwareError.OVERHEATING
+            detected |= HardwareError.OVERHEATING
         volts = self.voltage / t.voltage_unit_v
         if not self._get(Reg.MIN_VOLTAGE_LIMIT) <= volts <= self._get(Reg.MAX_VOLTAGE_LIMIT):
-            self.hardware_error |= HardwareError.INPUT_VOLTAGE
+            detected |= HardwareError.INPUT_VOLTAGE
         if self.overload:
-            self.hardware_error |= HardwareError.OVERLOAD
-        if self.hardware_error & self._get(Reg.SHUTDOWN):
+            detected |= HardwareError.OVERLOAD
+        # Only the errors selected in Shutdown (63) latch in Hardware Error Status and turn the torque
+        # off: with the factory value 52 a supply outside the voltage limits sets no bit at all.
+        self.hardware_error |= detected & self._get(Reg.SHUTDOWN)
+        if self.hardware_error:
             self._set(Reg.TORQUE_ENABLE, 0)
         old = self.position
         if self.torque_on:
@@ -123,6 +134,13 @@ class EmulatedServo:
             return StatusError.DATA_LENGTH, b""
         return StatusError.NONE, bytes(self.mem[address : address + length])
 
+    def _goal_position_ok(self, value: int) -> bool:
+        """Position mode: within the position limits; extended and current-based: +-256 turns."""
+        mode = self._get(Reg.OPERATING_MODE)
+        if mode in (OperatingMode.EXTENDED_POSITION, OperatingMode.CURRENT_BASED_POSITION):
+            return abs(value) <= EXTENDED_POSITION_RANGE
+        return self._get(Reg.MIN_POSITION_LIMIT) <= value <= self._get(Reg.MAX_POSITION_LIMIT)
+
     def write(self, address: int, data: bytes) -> int:
         regs = self.table.registers_in(address, len(data))
         if not regs or regs[0].address != address or regs[-1].address + regs[-1].size != address + len(data):
@@ -135,9 +153,9 @@ class EmulatedServo:
                 return StatusError.ACCESS
             if not r.check(value):
                 return StatusError.DATA_RANGE
-            if r.name is Reg.GOAL_POSITION and not (
-                self._get(Reg.MIN_POSITION_LIMIT) <= value <= self._get(Reg.MAX_POSITION_LIMIT)
-            ):
+            if r.bound is not None and abs(value) > self._get(r.bound):
+                return StatusError.DATA_LIMIT
+            if r.name is Reg.GOAL_POSITION and not self._goal_position_ok(value):
                 return StatusError.DATA_LIMIT
             values.append((r, value))
         for r, value in values:
