@@ -1,10 +1,13 @@
 """Benchmarks (commands that print figures, not timed tests): 30 Hz loop jitter, sync-read round
-trips against the emulated chain, and the camera pipeline (fake cameras -> shared memory -> reader).
+trips against the emulated chain or a chain on ``--port`` (a real arm, any emulator), and the
+camera pipeline (fake cameras -> shared memory -> reader).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,9 +15,13 @@ import numpy as np
 from panoptes.robot.registry import get_robot
 from panoptes_hw.cameras import CameraConfig, CameraRig, CameraRigConfig
 from panoptes_hw.clock import MonotonicClock
-from panoptes_hw.dynamixel.arm import ArmConfig, DynamixelArm
-from panoptes_hw.dynamixel.calibration import identity_calibration
-from panoptes_hw.emulator import ServoChain
+from panoptes_hw.dynamixel.bus import BusConfig, DynamixelBus
+from panoptes_hw.dynamixel.control_table import STATE_REGISTERS, Reg, get_control_table
+from panoptes_hw.dynamixel.errors import CommunicationError, SetupError
+from panoptes_hw.emulator import EmulatorConfig, ServoChain
+
+TABLE = get_control_table("XC330-M288-T")
+STATE_BLOCK = TABLE.block(STATE_REGISTERS)  # what the arm reads every cycle
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,36 +61,70 @@ class CameraBench:
     invalid_fraction: float
 
 
-def _emulated_arm(chain: ServoChain) -> DynamixelArm:
-    robot = get_robot("robopanoptes")
-    cfg = ArmConfig(port=chain.port)
-    cal = identity_calibration(
-        arm="bench", model=cfg.model, ticks_per_turn=4096, servo_ids=cfg.ids, joint_names=robot.joint_names
-    )
-    return DynamixelArm(cfg, robot, cal)
+@contextmanager
+def _chain(port: str | None, baudrate: int, ids: Sequence[int]) -> Iterator[DynamixelBus]:
+    """A connected bus on ``port`` (a real chain, or any emulator), or on a fresh emulated chain of
+    ``ids`` when ``port`` is None. Nothing here turns the torque on: goals written with the torque
+    off move nothing, and cost the bus the same."""
+    with ExitStack() as stack:
+        emulated = port is None
+        if port is None:
+            port = stack.enter_context(ServoChain(EmulatorConfig(ids=tuple(ids)))).port
+        bus = stack.enter_context(DynamixelBus(BusConfig(port=port, baudrate=baudrate), TABLE))
+        missing = []
+        for i in ids:
+            try:
+                bus.ping(i)
+            except CommunicationError:
+                missing.append(i)
+        if missing:
+            raise SetupError(
+                f"servos {missing} do not answer on {port} at {baudrate} bit/s; check --ids, --baud and the power"
+            )
+        if emulated:  # as the arm sets it up (return_delay_time: 0); the factory 500 us per servo
+            for i in ids:  # would starve the in-process emulator of the interpreter lock
+                bus.write(i, TABLE[Reg.RETURN_DELAY_TIME], 0)
+        yield bus
 
 
-def bench_sync_read(n: int = 500) -> Percentiles:
-    """Round trip of one 9-servo sync read (77 bytes each) through dynamixel-sdk and the pty, in ms."""
-    with ServoChain() as chain, _emulated_arm(chain) as arm:
+def _read(bus: DynamixelBus, ids: Sequence[int]) -> dict:
+    return bus.sync_read(ids, *STATE_BLOCK)
+
+
+def bench_sync_read(
+    n: int = 500, *, port: str | None = None, baudrate: int = 4_000_000, ids: Sequence[int] = tuple(range(9))
+) -> Percentiles:
+    """Round trip of one sync read (the arm's state block of every servo) through dynamixel-sdk, in
+    ms: against ``port``, or the emulator on a pty."""
+    with _chain(port, baudrate, ids) as bus:
         for _ in range(20):
-            arm.read_state()
+            _read(bus, ids)
         times = []
         for _ in range(n):
             t0 = time.perf_counter()
-            arm.read_state()
+            _read(bus, ids)
             times.append((time.perf_counter() - t0) * 1e3)
     return Percentiles.of(times)
 
 
-def bench_loop(seconds: float = 5.0, hz: float = 30.0) -> LoopBench:
-    """The teleoperation tick against two emulated chains: read the leader, read the follower,
-    write the follower's goals (two sync reads and a sync write), paced by the monotonic clock."""
+def bench_loop(
+    seconds: float = 5.0,
+    hz: float = 30.0,
+    *,
+    port: str | None = None,
+    baudrate: int = 4_000_000,
+    ids: Sequence[int] = tuple(range(9)),
+) -> LoopBench:
+    """The teleoperation tick: read the leader, read the follower, write the follower's goals (two
+    sync reads and a sync write), paced by the monotonic clock. Against two emulated chains, or
+    with ``port`` both reads and the write go to that one chain (goal := present position, torque
+    left as it is: nothing moves)."""
     clock = MonotonicClock()
     period = 1.0 / hz
-    with ServoChain() as lc, ServoChain() as fc, _emulated_arm(lc) as leader, _emulated_arm(fc) as follower:
-        lc.hand_motion = lambda t: [2048 + 200 * np.sin(t + k) for k in range(9)]
-        follower.enable_torque()
+    goal = TABLE[Reg.GOAL_POSITION]
+    with ExitStack() as stack:
+        follower = stack.enter_context(_chain(port, baudrate, ids))
+        leader = follower if port is not None else stack.enter_context(_chain(None, baudrate, ids))
         starts, work = [], []
         t_next = clock.now()
         end = t_next + seconds
@@ -91,9 +132,11 @@ def bench_loop(seconds: float = 5.0, hz: float = 30.0) -> LoopBench:
             clock.sleep_until(t_next)
             t0 = clock.now()
             starts.append((t0, t_next))
-            target = leader.read_state().position
-            follower.read_state()
-            follower.command_joints(target)
+            _read(leader, ids)
+            state = _read(follower, ids)
+            follower.sync_write(
+                goal, {i: TABLE.decode_from_block(Reg.PRESENT_POSITION, STATE_BLOCK[0], state[i].data) for i in ids}
+            )
             work.append((clock.now() - t0) * 1e3)
             t_next += period
     actual = np.array([s for s, _ in starts])
@@ -159,18 +202,20 @@ def bench_cameras(
     )
 
 
-def format_report(loop: LoopBench | None, rtt: Percentiles | None, cams: CameraBench | None) -> str:
+def format_report(
+    loop: LoopBench | None, rtt: Percentiles | None, cams: CameraBench | None, *, target: str = ""
+) -> str:
     out = []
     if loop is not None:
         out.append(
-            f"control loop {loop.hz:.0f} Hz, {loop.ticks} ticks: period error p50 {loop.period_error_ms.p50:.2f} ms, "
+            f"control loop {loop.hz:.0f} Hz{f' ({target})' if target else ''}, {loop.ticks} ticks: period error p50 {loop.period_error_ms.p50:.2f} ms, "
             f"p99 {loop.period_error_ms.p99:.2f} ms (max {loop.period_error_ms.max:.2f}); start lateness p50 "
             f"{loop.lateness_ms.p50:.2f} ms, p99 {loop.lateness_ms.p99:.2f} ms; leader read + follower read + write p50 "
             f"{loop.work_ms.p50:.2f} ms, p99 {loop.work_ms.p99:.2f} ms"
         )
     if rtt is not None:
         out.append(
-            f"sync read (9 servos x 77 bytes, emulator on a pty): p50 {rtt.p50:.3f} ms, p99 {rtt.p99:.3f} ms, "
+            f"sync read ({target or '9 servos x 77 bytes, emulator on a pty'}): p50 {rtt.p50:.3f} ms, p99 {rtt.p99:.3f} ms, "
             f"max {rtt.max:.2f} ms"
         )
     if cams is not None:

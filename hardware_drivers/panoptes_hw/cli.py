@@ -324,12 +324,19 @@ def cmd_rollout(args) -> int:
 def cmd_bench(args) -> int:
     from panoptes_hw.bench import bench_cameras, bench_loop, bench_sync_read, format_report
 
-    loop = None if "loop" in args.skip else bench_loop(args.seconds)
-    rtt = None if "rtt" in args.skip else bench_sync_read(args.reads)
+    ids = tuple(args.ids)
+    chain = dict(port=args.port, baudrate=args.baud, ids=ids)
+    target = f"{len(ids)} servos {list(ids)} on {args.port} at {args.baud} bit/s" if args.port else ""
+    try:
+        loop = None if "loop" in args.skip else bench_loop(args.seconds, **chain)
+        rtt = None if "rtt" in args.skip else bench_sync_read(args.reads, **chain)
+    except (*_known_errors(), ValueError) as e:
+        _print_error(e)
+        return 1
     cams = None
     if "cameras" not in args.skip:
         cams = bench_cameras(args.cameras, args.seconds, args.width, args.height)
-    print(format_report(loop, rtt, cams))
+    print(format_report(loop, rtt, cams, target=target))
     return 0
 
 
@@ -411,6 +418,12 @@ def register(subparsers) -> None:
     bench.add_argument("--width", type=int, default=640)
     bench.add_argument("--height", type=int, default=480)
     bench.add_argument("--skip", nargs="*", default=[], choices=["loop", "rtt", "cameras"])
+    bench.add_argument(
+        "--port", help="measure this chain (a real arm or any emulator) instead of the built-in emulator; "
+        "nothing is moved: the torque is left as it is and goals equal present positions"
+    )  # fmt: skip
+    bench.add_argument("--baud", type=int, default=4_000_000, help="baud rate of --port (default 4000000)")
+    bench.add_argument("--ids", type=int, nargs="+", default=list(range(9)), help="servo ids (default 0-8)")
     bench.set_defaults(func=cmd_bench)
     emu = hsub.add_parser("emulator", help="serve emulated XC330 servos on a pseudo-terminal (prints its path)")
     emu.add_argument("--servos", type=int, default=9)

@@ -17,7 +17,8 @@ import yaml
 from panoptes.data.writer import read_manifest
 from panoptes_hw.cli import register_commands
 from panoptes_hw.dynamixel import ArmCalibration, Reg, identity_calibration
-from panoptes_hw.emulator import ServoChain
+from panoptes_hw.emulator import EmulatorConfig, ServoChain
+from panoptes_hw.emulator.protocol import Instruction
 
 
 def test_entry_point_object_registers_the_commands():
@@ -176,3 +177,17 @@ def test_first_calibration_with_the_shipped_config(robot, tmp_path):
     cal = ArmCalibration.load(written)
     assert [j.offset_ticks for j in cal.joints] == offsets
     assert [j.sign for j in cal.joints] == signs
+
+
+def test_hw_bench_measures_a_chain_on_any_port(capsys):
+    from panoptes.cli.main import main
+
+    with ServoChain(EmulatorConfig(ids=(3, 5, 7))) as chain:
+        argv = ["hw", "bench", "--port", chain.port, "--baud", "4000000", "--ids", "3", "5", "7"]
+        assert main([*argv, "--skip", "cameras", "--seconds", "0.5", "--reads", "20"]) == 0
+        out = capsys.readouterr().out
+        assert f"3 servos [3, 5, 7] on {chain.port} at 4000000 bit/s" in out and "sync read" in out, out
+        assert chain.log.instructions[Instruction.SYNC_READ] >= 20 + 2 * 14  # its reads went to this chain
+        assert [chain.read_register(i, Reg.TORQUE_ENABLE) for i in (3, 5, 7)] == [0, 0, 0]  # nothing moved
+        assert main([*argv[:-4], "--ids", "3", "4", "--skip", "cameras", "loop", "--reads", "5"]) == 1
+        assert "servos [4] do not answer on" in capsys.readouterr().err
