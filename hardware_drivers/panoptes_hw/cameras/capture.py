@@ -124,6 +124,10 @@ def open_source(cam: CameraConfig, index: int, life: int):
         from panoptes_hw.cameras.fake import FakeSource
 
         return FakeSource(cam, index, life)
+    if cam.source is CameraSourceKind.TWIN:
+        from panoptes_hw.twin.cameras import TwinCameraSource
+
+        return TwinCameraSource(cam)
     return V4LSource(cam)
 
 

@@ -11,6 +11,7 @@ from enum import StrEnum
 class CameraSourceKind(StrEnum):
     V4L = "v4l"  # a UVC camera through OpenCV's V4L2 backend
     FAKE = "fake"  # generated or file-backed frames, for tests and demos
+    TWIN = "twin"  # frames rendered by the simulated twin (device: the twin's cameras.json)
 
 
 class FakePattern(StrEnum):
@@ -82,6 +83,8 @@ class CameraConfig:
             raise ValueError(f"camera {self.name}: device is required, e.g. /dev/v4l/by-path/pci-...-video-index0")
         if self.source is CameraSourceKind.FAKE and self.fake is None:
             self.fake = FakeCameraConfig()
+        if self.source is CameraSourceKind.TWIN and not self.device:
+            raise ValueError(f"camera {self.name}: a twin camera needs device: the twin's cameras.json")
 
     @property
     def output_shape(self) -> tuple[int, int, int]:

@@ -54,6 +54,9 @@ class EmulatedServo:
         self.hardware_error = 0
         self.busy_until = 0.0  # rebooting
         self.pending: tuple[int, bytes] | None = None  # REG_WRITE
+        # When set, drive(servo) -> current (mA) sets position (ticks), velocity (ticks/s) and
+        # temperature from an outside model instead of this servo's own response.
+        self.drive = None
         self._t_last = time.monotonic()
         self._t_boot = self._t_last
 
@@ -94,7 +97,10 @@ class EmulatedServo:
         if self.hardware_error:
             self._set(Reg.TORQUE_ENABLE, 0)
         old = self.position
-        if self.torque_on:
+        if self.drive is not None:  # an outside model moves the servo (the simulated twin)
+            current = self.drive(self)
+            old = self.position - self.velocity * dt  # the model gives the velocity itself
+        elif self.torque_on:
             goal = float(self._get(Reg.GOAL_POSITION))
             step = (goal - self.position) * (1.0 - math.exp(-self.cfg.response * dt))
             vmax = self.cfg.max_speed / t.radians_per_tick * dt

@@ -1,0 +1,78 @@
+"""The simulated twin at toy size: the unchanged hardware stack (arms over dynamixel-sdk on the twin's
+ptys, the camera rig with its capture processes, the teleop session) drives the MuJoCo task."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from panoptes.data.writer import ShardWriter, read_manifest
+from panoptes_hw.cameras import CameraConfig, CameraRig, CameraRigConfig
+from panoptes_hw.clock import MonotonicClock
+from panoptes_hw.config import TeleopConfig
+from panoptes_hw.dynamixel import Reg
+from panoptes_hw.teleop import SessionState, TeleopEvent, TeleopSession
+from panoptes_hw.twin import SimTwin, TwinConfig
+
+from .conftest import make_arm
+from .test_teleop import _drive, wait_for
+
+CAMERAS = ("head_tip", "head_front")
+
+
+def test_teleop_records_the_expert_through_the_twin_and_faults_reach_the_stack(robot, sysfs, tmp_path):
+    cfg = TwinConfig(
+        task="sweep-easy", width=16, height=16, cameras=CAMERAS, camera_hz=10.0, episodes=None,
+        task_overrides={"episode_seconds": 3.0}, run_dir=str(tmp_path / "twin"),
+    )  # fmt: skip
+    with SimTwin(cfg) as twin:
+        run = tmp_path / "twin"
+        cams = tuple(CameraConfig(name=n, source="twin", device=str(run / "cameras.json"), width=16, height=16)
+                     for n in CAMERAS)  # fmt: skip
+        rig = CameraRig(CameraRigConfig(devices=cams, max_age_s=0.5))
+        leader = make_arm(str(run / "leader"), robot, sysfs, name="leader")
+        follower = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0)
+        writer = ShardWriter(tmp_path / "demos", robot=robot, cameras=list(CAMERAS), source="teleop")
+        with rig, leader, follower:
+            session = TeleopSession(
+                leader=leader, follower=follower, cameras=rig, writer=writer, config=TeleopConfig(),
+                clock=MonotonicClock(),
+            )  # fmt: skip
+            session.prepare()
+            gaps = []
+
+            def tracking() -> bool:  # while tracking: the simulated joints follow the goals sent on the bus
+                gaps.append(np.abs(twin.env.read_joints().position - follower.last_goal).max())
+                return session.episode_steps >= 12
+
+            _drive(
+                session,
+                [
+                    (TeleopEvent.START, lambda: True),
+                    (TeleopEvent.STOP, tracking),
+                    (TeleopEvent.QUIT, lambda: len(session.summary.saved) == 1),
+                ],
+            )
+            assert np.median(gaps) < 0.1, gaps
+            frames = rig.latest_frames()
+            assert all(f.valid for f in frames) and all(f.seq > 0 for f in frames)
+            assert all(0 < time.monotonic() - f.timestamp < 0.5 for f in frames)  # wall-clock capture time
+
+            # faults reach the unchanged stack: an overheated joint, a stalled camera
+            twin.stall_camera("head_front", 3.0)
+            twin.overheat(3, 80.0)
+            session2 = TeleopSession(
+                leader=leader, follower=follower, cameras=rig, writer=writer, config=TeleopConfig(),
+                clock=MonotonicClock(),
+            )  # fmt: skip
+            _drive(session2, [(TeleopEvent.QUIT, lambda: session2.state is SessionState.FAULTED)])
+            assert any("servo 3 (joint3): overheating" in f for f in session2.summary.faults)
+            wait_for(lambda: not rig.latest_frames()[1].valid, timeout_s=5.0)  # the mask the policy gets
+            assert rig.latest_frames()[0].valid
+            assert twin.follower.read_register(3, Reg.TORQUE_ENABLE) == 0
+        wait_for(lambda: twin.stats.scores, timeout_s=10.0)  # an episode ended and was scored
+        assert 0.0 <= twin.stats.scores[0]["score"] <= 1.0
+        assert twin.error is None and twin.stats.real_time_factor > 0.5
+    manifest = read_manifest(tmp_path / "demos")
+    assert manifest["n_episodes"] == 1 and manifest["episodes"][0]["length"] >= 12
