@@ -42,8 +42,13 @@ def test_teleop_records_the_expert_through_the_twin_and_faults_reach_the_stack(r
             session.prepare()
             gaps = []
 
-            def tracking() -> bool:  # while tracking: the simulated joints follow the goals sent on the bus
-                gaps.append(np.abs(twin.env.read_joints().position - follower.last_goal).max())
+            def tracking() -> bool:
+                # the goals sent on the bus are the simulated actuators' targets, and the present
+                # positions read on the bus are the simulated joints (each within a tick of motion)
+                n = robot.n_joints
+                gaps.append(np.abs(twin.env.data.ctrl[:n] - follower.last_goal).max())
+                read = follower.read_joints().position
+                gaps.append(np.abs(twin.env.read_joints().position - read).max())
                 return session.episode_steps >= 12
 
             _drive(
@@ -54,7 +59,7 @@ def test_teleop_records_the_expert_through_the_twin_and_faults_reach_the_stack(r
                     (TeleopEvent.QUIT, lambda: len(session.summary.saved) == 1),
                 ],
             )
-            assert np.median(gaps) < 0.1, gaps
+            assert np.median(gaps) < 0.05, gaps
             frames = rig.latest_frames()
             assert all(f.valid for f in frames) and all(f.seq > 0 for f in frames)
             assert all(0 < time.monotonic() - f.timestamp < 0.5 for f in frames)  # wall-clock capture time

@@ -33,6 +33,7 @@ from panoptes_hw.twin.cameras import TwinCameraPublisher
 
 logger = logging.getLogger(__name__)
 
+HOME_TOLERANCE = 0.05  # rad: the simulated arm counts as at home (the reset pose) within this
 STALL_CURRENT_MA = 1800.0  # XC330-M288 at 5 V: the actuator's force limit draws this much
 
 
@@ -115,6 +116,7 @@ class SimTwin:
         self.seed = c.seed
         self.episode = 0
         self.error: BaseException | None = None
+        self.phase = "wait"  # wait -> episode -> homing -> (next seed) episode ...
 
     # ---- ticks <-> radians (identity calibration: configs/calibration/emulated_identity*.json) ----
     def to_ticks(self, radians: np.ndarray) -> np.ndarray:
@@ -135,7 +137,8 @@ class SimTwin:
             os.symlink(chain.port, link)
         for k, s in enumerate(self.follower._servos):
             s.drive = lambda servo, k=k: self._drive(k, servo)
-        self._reset(self.seed)
+        self.env.reset(self.seed)  # the scene of the first seed; its episode starts when the follower holds
+        self._snapshot()
         shape = (c.height, c.width, 3)
         self.cameras = TwinCameraPublisher(self.run_dir / "cameras.json", list(self.env.camera_names), shape)
         self._stop.clear()
@@ -239,21 +242,31 @@ class SimTwin:
         self.stats.frames += 1
 
     def _end_episode(self) -> None:
-        s = self.env.score()
-        self.stats.scores.append({"seed": self.seed, "score": float(s.score), "success": bool(s.success)})
-        logger.warning("twin episode %d (seed %d): score %.3f, success %s", self.episode, self.seed, s.score, s.success)
+        sc = self.env.score()
+        self.stats.scores.append({"seed": self.seed, "score": float(sc.score), "success": bool(sc.success)})
+        logger.warning(
+            "twin episode %d (seed %d): score %.3f, success %s", self.episode, self.seed, sc.score, sc.success
+        )
         self.episode += 1
         if self.config.episodes is not None and self.episode >= self.config.episodes:
             self._stop.set()
-            return
-        self._reset(self.seed + 1)
+
+    def _follower_ready(self) -> bool:
+        """The follower holds torque and the simulated arm is at home: an episode may start."""
+        with self.follower._lock:
+            on = all(s.torque_on for s in self.follower._servos)
+        return on and float(np.abs(self._q).max()) < HOME_TOLERANCE
 
     def _run(self) -> None:
+        """Phases: WAIT (the leader at home until the follower holds torque at home), EPISODE (the
+        expert leads for ``episode_seconds``, then the score), HOMING (the leader back home), and
+        WAIT again for the next seed. The simulation runs through all of them."""
         c = self.config
         period = 1.0 / c.control_hz
         frame_every = max(1, round(c.control_hz / c.camera_hz))
         episode_ticks = int(round(self.task.episode_seconds * c.control_hz))
         tick_in_episode = 0
+        home = np.zeros(self.robot.n_joints)
         try:
             self._publish_frames()  # the GL context lives on this thread: every render happens here
             self._ready.set()
@@ -263,15 +276,22 @@ class SimTwin:
                 self.env.step_control()
                 self._snapshot()
                 self._heat(period)
-                self._leader_follows()
+                if self.phase == "episode":
+                    self._leader_follows()
+                    tick_in_episode += 1
+                    if tick_in_episode >= episode_ticks or (self.expert is not None and self.expert.done):
+                        self._end_episode()
+                        self.phase, tick_in_episode = "homing", 0
+                        self.seed += 1
+                else:
+                    self.leader.set_hand_positions(self.to_ticks(home))
+                    if self._follower_ready() or not self.config.expert_leader:
+                        self._reset(self.seed)
+                        self.phase = "episode"
                 self.stats.ticks += 1
                 self.stats.sim_s += period
-                tick_in_episode += 1
-                if tick_in_episode % frame_every == 0:
+                if self.stats.ticks % frame_every == 0:
                     self._publish_frames()
-                if tick_in_episode >= episode_ticks:
-                    self._end_episode()
-                    tick_in_episode = 0
                 t_next += period
                 now = time.monotonic()
                 self.stats.wall_s = now - t0
