@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import queue
@@ -361,6 +362,80 @@ def cmd_emulator(args) -> int:
             return 0
 
 
+# ---- hw twin ------------------------------------------------------------------------------------
+
+
+def _at(spec: str, what: str) -> tuple[str, float, float]:
+    """'NAME@T:V' -> (NAME, T seconds after the start, V)."""
+    try:
+        name, rest = spec.split("@", 1)
+        t, _, v = rest.partition(":")
+        return name, float(t), float(v or 0.0)
+    except ValueError:
+        raise SystemExit(f"{what} wants NAME@SECONDS[:VALUE], e.g. 3@10:80, got {spec!r}") from None
+
+
+def cmd_twin(args) -> int:
+    import logging
+
+    from panoptes_hw.twin import SimTwin, TwinConfig
+
+    if args.figures:
+        from panoptes_hw.twin.figures import expert_through_twin
+
+        seeds = list(range(args.seed, args.seed + (args.episodes or 3)))
+        figures = expert_through_twin(args.task, seeds, size=args.size, n_cameras=args.cameras)
+        for line in figures.lines():
+            print(line)
+        return 0
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    overrides = {"episode_seconds": args.episode_seconds} if args.episode_seconds else {}
+    cfg = TwinConfig(
+        task=args.task, seed=args.seed, episodes=args.episodes, width=args.size, height=args.size,
+        run_dir=args.run_dir, expert_leader=not args.no_expert, task_overrides=overrides,
+    )  # fmt: skip
+    faults = [("overheat", *_at(f, "--overheat")) for f in args.overheat or []]
+    faults += [("stall", *_at(f, "--stall-camera")) for f in args.stall_camera or []]
+    faults += [("kill", *_at(f, "--kill-camera")) for f in args.kill_camera or []]
+    _sigterm_as_interrupt()
+    try:
+        with SimTwin(cfg) as twin:
+            print(
+                f"twin of {args.task} (seed {args.seed}) running: follower {twin.run_dir / 'follower'} -> "
+                f"{twin.follower.port}, leader {twin.run_dir / 'leader'} -> {twin.leader.port}, cameras "
+                f"{twin.run_dir / 'cameras.json'}. Use hardware_drivers/configs/twin.yaml. Ctrl-C ends.",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+            t0 = time.monotonic()
+            while not twin._stop.is_set():
+                time.sleep(0.1)
+                now = time.monotonic() - t0
+                for f in [f for f in faults if f[2] <= now]:
+                    faults.remove(f)
+                    kind, name, _, value = f
+                    if kind == "overheat":
+                        twin.overheat(int(name), value or 80.0)
+                    elif kind == "stall":
+                        twin.stall_camera(name, value or 3.0)
+                    else:
+                        twin.kill_camera(name)
+                    print(f"twin fault at {now:.1f} s: {kind} {name} {value or ''}", file=sys.stderr, flush=True)
+            error = twin.error
+    except KeyboardInterrupt as e:
+        error, code = None, _interrupt_code(e)
+    else:
+        code = 0
+    s = twin.stats
+    print(
+        json.dumps({"scores": s.scores, "real_time_factor": round(s.real_time_factor, 3), "late_ticks": s.late_ticks,
+                    "ticks": s.ticks, "frames": s.frames}),
+    )  # fmt: skip
+    if error is not None:
+        print(f"error: the twin's simulation failed: {error}", file=sys.stderr)
+        return 1
+    return code
+
+
 # ---- registration -------------------------------------------------------------------------------
 
 
@@ -429,6 +504,20 @@ def register(subparsers) -> None:
     emu.add_argument("--servos", type=int, default=9)
     emu.add_argument("--wave", action="store_true", help="move the (torque-off) servos as if a hand moved a leader")
     emu.set_defaults(func=cmd_emulator)
+    twin = hsub.add_parser("twin", help="the simulated twin: the MuJoCo task behind emulated chains and cameras")
+    twin.add_argument("--task", default="sweep-easy", help="a registered sim task (panoptes sim tasks)")
+    twin.add_argument("--seed", type=int, default=0, help="the first episode's seed; then seed+1, ...")
+    twin.add_argument("--episodes", type=int, help="stop after this many episodes (default: until Ctrl-C)")
+    twin.add_argument("--episode-seconds", type=float, help="override the task's episode length")
+    twin.add_argument("--size", type=int, default=96, help="camera render size (square)")
+    twin.add_argument("--run-dir", default="/tmp/panoptes-twin", help="where the port links and cameras.json go")
+    twin.add_argument("--no-expert", action="store_true", help="the leader stays at home (for rollouts)")
+    twin.add_argument("--overheat", action="append", metavar="JOINT@S[:C]", help="heat a joint at S s to C degC")
+    twin.add_argument("--stall-camera", action="append", metavar="CAM@S[:D]", help="stall a camera for D s")
+    twin.add_argument("--kill-camera", action="append", metavar="CAM@S", help="kill a camera at S s")
+    twin.add_argument("--figures", action="store_true", help="print the expert-through-twin and real-time figures")
+    twin.add_argument("--cameras", type=int, help="with --figures: only the first N cameras")
+    twin.set_defaults(func=cmd_twin)
 
 
 class _Commands:
