@@ -394,6 +394,10 @@ def cmd_twin(args) -> int:
         task=args.task, seed=args.seed, episodes=args.episodes, width=args.size, height=args.size,
         run_dir=args.run_dir, expert_leader=not args.no_expert, task_overrides=overrides,
     )  # fmt: skip
+    if args.cameras:
+        from panoptes.robot.registry import get_robot
+
+        cfg.cameras = tuple(get_robot("robopanoptes").camera_names[: args.cameras])
     faults = [("overheat", *_at(f, "--overheat")) for f in args.overheat or []]
     faults += [("stall", *_at(f, "--stall-camera")) for f in args.stall_camera or []]
     faults += [("kill", *_at(f, "--kill-camera")) for f in args.kill_camera or []]
@@ -516,7 +520,7 @@ def register(subparsers) -> None:
     twin.add_argument("--stall-camera", action="append", metavar="CAM@S[:D]", help="stall a camera for D s")
     twin.add_argument("--kill-camera", action="append", metavar="CAM@S", help="kill a camera at S s")
     twin.add_argument("--figures", action="store_true", help="print the expert-through-twin and real-time figures")
-    twin.add_argument("--cameras", type=int, help="with --figures: only the first N cameras")
+    twin.add_argument("--cameras", type=int, help="render only the first N cameras")
     twin.set_defaults(func=cmd_twin)
 
 

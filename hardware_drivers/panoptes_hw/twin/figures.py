@@ -6,9 +6,12 @@ unchanged teleop stack between the expert leader and the simulated follower, aga
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +29,7 @@ class TwinFigures:
     size: int
     cameras: int
     wall_s: float
+    stack_faults: list[str]
 
     def lines(self) -> list[str]:
         ratio = np.mean(self.twin_scores) / np.mean(self.sim_scores) if np.mean(self.sim_scores) > 0 else float("nan")
@@ -35,7 +39,8 @@ class TwinFigures:
                         "sim_mean": float(np.mean(self.sim_scores)), "ratio": float(ratio)}),
             json.dumps({"figure": "twin real-time factor", "size": f"{self.size}x{self.size}", "cameras": self.cameras,
                         "rtf": round(self.real_time_factor, 3), "late_ticks": self.late_ticks, "ticks": self.ticks,
-                        "frames": self.frames, "wall_s": round(self.wall_s, 1)}),
+                        "frames": self.frames, "wall_s": round(self.wall_s, 1),
+                        "faults_seen_by_the_stack": self.stack_faults}),
         ]  # fmt: skip
 
 
@@ -50,14 +55,11 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
     from panoptes_hw.config import TeleopConfig
     from panoptes_hw.dynamixel import ArmConfig, DynamixelArm, identity_calibration
     from panoptes_hw.teleop import TeleopSession
-    from panoptes_hw.twin.twin import SimTwin, TwinConfig
 
     robot = get_robot("robopanoptes")
     names = list(robot.camera_names)[: n_cameras if n_cameras is not None else None]
     tmp = tempfile.mkdtemp(prefix="panoptes-twin-figures-")
     sysfs = tempfile.mkdtemp()
-    cfg = TwinConfig(task=task, seed=seeds[0], episodes=len(seeds), width=size, height=size, cameras=tuple(names),
-                     run_dir=f"{tmp}/twin")  # fmt: skip
 
     def arm(port: str, name: str) -> DynamixelArm:
         c = ArmConfig(name=name, port=port, sysfs_root=sysfs, approach_velocity=2.0)
@@ -66,28 +68,44 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
         return DynamixelArm(c, robot, cal)
 
     t0 = time.monotonic()
-    with SimTwin(cfg) as twin:
-        cams = tuple(CameraConfig(name=n, source="twin", device=f"{tmp}/twin/cameras.json", width=size, height=size)
+    run = f"{tmp}/twin"
+    # The twin in its own process, as `panoptes hw twin` runs it: the stack here busy-waits on the
+    # bus like on the robot and must not share an interpreter lock with the simulated servos.
+    twin = subprocess.Popen(
+        [sys.executable, "-m", "panoptes.cli.main", "hw", "twin", "--task", task, "--seed", str(seeds[0]),
+         "--episodes", str(len(seeds)), "--size", str(size), "--run-dir", run, "--cameras", str(len(names))],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180
+        while not Path(run, "cameras.json").exists():
+            if twin.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the twin did not start (exit {twin.poll()})")
+            time.sleep(0.2)
+        cams = tuple(CameraConfig(name=n, source="twin", device=f"{run}/cameras.json", width=size, height=size)
                      for n in names)  # fmt: skip
         rig = CameraRig(CameraRigConfig(devices=cams, max_age_s=0.5, ready_timeout_s=120.0))
         writer = ShardWriter(f"{tmp}/demos", robot=robot, cameras=names, source="teleop")
-        with rig, arm(f"{tmp}/twin/leader", "leader") as leader, arm(f"{tmp}/twin/follower", "follower") as follower:
+        with rig, arm(f"{run}/leader", "leader") as leader, arm(f"{run}/follower", "follower") as follower:
             session = TeleopSession(leader=leader, follower=follower, cameras=rig, writer=writer,
                                     config=TeleopConfig(), clock=MonotonicClock())  # fmt: skip
             session.prepare()
-            while len(twin.stats.scores) < len(seeds) and twin.error is None:
+            while twin.poll() is None:
                 session.run(max_ticks=30)
             session.close()
-        stats = twin.stats
-    if twin.error is not None:
-        raise RuntimeError(f"the twin failed: {twin.error}") from twin.error
+            faults = list(session.summary.faults)
+        out, _ = twin.communicate(timeout=30)
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+    stats = json.loads(out.strip().splitlines()[-1])
     sim_scores = []
     with SimRobot(get_task(task), SimConfig(width=16, height=16, cameras=("head_tip",))) as env:
         for seed in seeds:
             sim_scores.append(run_expert_episode(env, seed)[0])
     return TwinFigures(
-        task=task, seeds=list(seeds), twin_scores=[s["score"] for s in stats.scores[: len(seeds)]],
-        sim_scores=[float(x) for x in sim_scores], real_time_factor=stats.real_time_factor,
-        late_ticks=stats.late_ticks, ticks=stats.ticks, frames=stats.frames, size=size, cameras=len(names),
-        wall_s=time.monotonic() - t0,
+        task=task, seeds=list(seeds), twin_scores=[s["score"] for s in stats["scores"][: len(seeds)]],
+        sim_scores=[float(x) for x in sim_scores], real_time_factor=stats["real_time_factor"],
+        late_ticks=stats["late_ticks"], ticks=stats["ticks"], frames=stats["frames"], size=size,
+        cameras=len(names), wall_s=time.monotonic() - t0, stack_faults=faults,
     )  # fmt: skip
