@@ -53,6 +53,24 @@ class TwinCameraPublisher:
         self.store.close()
 
 
+class TwinCameraControl:
+    """The twin's handle on the renderer's cameras (in another process): stall and kill them."""
+
+    def __init__(self, meta_path: str | Path) -> None:
+        meta = json.loads(Path(meta_path).read_text())
+        self.cameras = list(meta["cameras"])
+        self.store = FrameStore.attach(meta["shm"], [tuple(meta["shape"])] * len(self.cameras))
+
+    def stall(self, camera: str, seconds: float) -> None:
+        self.store.slots[self.cameras.index(camera)].set(STALLED_UNTIL, time.monotonic() + seconds)
+
+    def kill(self, camera: str, dead: bool = True) -> None:
+        self.store.slots[self.cameras.index(camera)].set(DEAD, int(dead))
+
+    def close(self) -> None:
+        self.store.close()
+
+
 class TwinCameraSource:
     """The capture process's side (``open_source`` for ``source: twin``): BGR frames, blocking
     until the twin renders the next one, like a V4L read."""

@@ -23,13 +23,14 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field
+from multiprocessing import shared_memory
 from pathlib import Path
 
 import numpy as np
 
 from panoptes_hw.dynamixel.control_table import Reg, get_control_table
 from panoptes_hw.emulator import EmulatorConfig, ServoChain
-from panoptes_hw.twin.cameras import TwinCameraPublisher
+from panoptes_hw.twin.cameras import TwinCameraControl
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +81,6 @@ def make_expert(task, env, seed: int):
 
 class SimTwin:
     def __init__(self, config: TwinConfig | None = None) -> None:
-        import panoptes.sim.render  # noqa: F401  (imported here, not on the loop's thread at its first frame)
         from panoptes.sim.env import SimConfig, SimRobot
         from panoptes.sim.tasks import get_task
 
@@ -111,7 +111,7 @@ class SimTwin:
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
-        self.cameras: TwinCameraPublisher | None = None
+        self.cameras: TwinCameraControl | None = None
         self.expert = None
         self.seed = c.seed
         self.episode = 0
@@ -127,7 +127,6 @@ class SimTwin:
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> SimTwin:
-        c = self.config
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.follower.start()
         self.leader.start()
@@ -139,8 +138,7 @@ class SimTwin:
             s.drive = lambda servo, k=k: self._drive(k, servo)
         self.env.reset(self.seed)  # the scene of the first seed; its episode starts when the follower holds
         self._snapshot()
-        shape = (c.height, c.width, 3)
-        self.cameras = TwinCameraPublisher(self.run_dir / "cameras.json", list(self.env.camera_names), shape)
+        self._start_renderer()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="sim-twin", daemon=True)
         self._thread.start()
@@ -148,6 +146,44 @@ class SimTwin:
             self.stop()
             raise RuntimeError(f"the twin did not start: {self.error or 'no first frame within 120 s'}")
         return self
+
+    def _start_renderer(self) -> None:
+        import multiprocessing as mp
+
+        from panoptes_hw.twin.render_process import QPOS, render_main
+
+        c = self.config
+        meta = self.run_dir / "cameras.json"
+        meta.unlink(missing_ok=True)
+        self._block = shared_memory.SharedMemory(create=True, size=8 * (QPOS + self.env.model.nq))
+        self._request = np.ndarray((QPOS + self.env.model.nq,), np.float64, buffer=self._block.buf)
+        self._request[:] = 0.0
+        sim = {"width": c.width, "height": c.height, "control_hz": c.control_hz}
+        self._renderer = mp.get_context("spawn").Process(
+            target=render_main, name="twin-renderer", daemon=True,
+            args=(c.task, dict(c.task_overrides), sim, list(self.env.camera_names), self._block.name, str(meta)),
+        )  # fmt: skip
+        self._renderer.start()
+        deadline = time.monotonic() + 120.0
+        while not meta.exists():
+            if not self._renderer.is_alive() or time.monotonic() > deadline:
+                code = self._renderer.exitcode
+                self._stop_renderer()
+                raise RuntimeError(f"the twin's renderer did not start (exit code {code})")
+            time.sleep(0.05)
+        self.cameras = TwinCameraControl(meta)
+
+    def _stop_renderer(self) -> None:
+        if getattr(self, "_renderer", None) is None:
+            return
+        self._request[0] = 1.0  # STOP
+        self._renderer.join(timeout=10.0)
+        if self._renderer.is_alive():
+            self._renderer.kill()
+        self._renderer = None
+        del self._request
+        self._block.close()
+        self._block.unlink()
 
     def stop(self) -> None:
         self._stop.set()
@@ -157,6 +193,8 @@ class SimTwin:
         if self.cameras is not None:
             self.cameras.close()
             self.cameras = None
+        self._stop_renderer()
+        self.env.close()
         self.follower.stop()
         self.leader.stop()
         for name in ("follower", "leader"):
@@ -235,10 +273,13 @@ class SimTwin:
             self.temperature += dt * (c.heat_c_per_s * load - (self.temperature - c.ambient_c) / c.cool_tau_s)
 
     def _publish_frames(self) -> None:
-        if self.cameras is None:
-            return
-        images = self.env.render()
-        self.cameras.publish(images, time.monotonic())
+        """Ask the renderer for a frame of the present state (it renders while the physics goes on)."""
+        from panoptes_hw.twin.render_process import QPOS, REQUEST, SEED
+
+        req = self._request
+        req[SEED] = self.seed
+        req[QPOS:] = self.env.data.qpos
+        req[REQUEST] += 1
         self.stats.frames += 1
 
     def _end_episode(self) -> None:
@@ -268,7 +309,7 @@ class SimTwin:
         tick_in_episode = 0
         home = np.zeros(self.robot.n_joints)
         try:
-            self._publish_frames()  # the GL context lives on this thread: every render happens here
+            self._publish_frames()
             self._ready.set()
             t0 = t_next = time.monotonic()
             while not self._stop.is_set():
@@ -305,5 +346,3 @@ class SimTwin:
             logger.exception("the twin's simulation loop failed")
             self._ready.set()
             raise
-        finally:
-            self.env.close()  # the renderer belongs to this thread
