@@ -1,0 +1,111 @@
+"""Figures of the twin (a command, not a test): the expert's score through the twin, with the
+unchanged teleop stack between the expert leader and the simulated follower, against its score in
+``panoptes sim`` on the same seeds; the twin's real-time factor and late ticks at the render size.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(kw_only=True)
+class TwinFigures:
+    task: str
+    seeds: list[int]
+    twin_scores: list[float]
+    sim_scores: list[float]
+    real_time_factor: float
+    late_ticks: int
+    ticks: int
+    frames: int
+    size: int
+    cameras: int
+    wall_s: float
+    stack_faults: list[str]
+
+    def lines(self) -> list[str]:
+        ratio = np.mean(self.twin_scores) / np.mean(self.sim_scores) if np.mean(self.sim_scores) > 0 else float("nan")
+        return [
+            json.dumps({"figure": "expert score through the twin", "task": self.task, "seeds": self.seeds,
+                        "twin": self.twin_scores, "sim": self.sim_scores, "twin_mean": float(np.mean(self.twin_scores)),
+                        "sim_mean": float(np.mean(self.sim_scores)), "ratio": float(ratio)}),
+            json.dumps({"figure": "twin real-time factor", "size": f"{self.size}x{self.size}", "cameras": self.cameras,
+                        "rtf": round(self.real_time_factor, 3), "late_ticks": self.late_ticks, "ticks": self.ticks,
+                        "frames": self.frames, "wall_s": round(self.wall_s, 1),
+                        "faults_seen_by_the_stack": self.stack_faults}),
+        ]  # fmt: skip
+
+
+def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: int | None = None) -> TwinFigures:
+    from panoptes.data.writer import ShardWriter
+    from panoptes.robot import get_robot
+    from panoptes.sim.collect import run_expert_episode
+    from panoptes.sim.env import SimConfig, SimRobot
+    from panoptes.sim.tasks import get_task
+    from panoptes_hw.cameras import CameraConfig, CameraRig, CameraRigConfig
+    from panoptes_hw.clock import MonotonicClock
+    from panoptes_hw.config import TeleopConfig
+    from panoptes_hw.dynamixel import ArmConfig, DynamixelArm, identity_calibration
+    from panoptes_hw.teleop import TeleopSession
+
+    robot = get_robot("robopanoptes")
+    names = list(robot.camera_names)[: n_cameras if n_cameras is not None else None]
+    tmp = tempfile.mkdtemp(prefix="panoptes-twin-figures-")
+    sysfs = tempfile.mkdtemp()
+
+    def arm(port: str, name: str) -> DynamixelArm:
+        c = ArmConfig(name=name, port=port, sysfs_root=sysfs, approach_velocity=2.0)
+        cal = identity_calibration(arm=name, model=c.model, ticks_per_turn=4096, servo_ids=c.ids,
+                                   joint_names=robot.joint_names)  # fmt: skip
+        return DynamixelArm(c, robot, cal)
+
+    t0 = time.monotonic()
+    run = f"{tmp}/twin"
+    # The twin in its own process, as `panoptes hw twin` runs it: the stack here busy-waits on the
+    # bus like on the robot and must not share an interpreter lock with the simulated servos.
+    twin = subprocess.Popen(
+        [sys.executable, "-m", "panoptes.cli.main", "hw", "twin", "--task", task, "--seed", str(seeds[0]),
+         "--episodes", str(len(seeds)), "--size", str(size), "--run-dir", run, "--cameras", str(len(names))],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180
+        while not Path(run, "cameras.json").exists():
+            if twin.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the twin did not start (exit {twin.poll()})")
+            time.sleep(0.2)
+        cams = tuple(CameraConfig(name=n, source="twin", device=f"{run}/cameras.json", width=size, height=size)
+                     for n in names)  # fmt: skip
+        rig = CameraRig(CameraRigConfig(devices=cams, max_age_s=0.5, ready_timeout_s=120.0))
+        writer = ShardWriter(f"{tmp}/demos", robot=robot, cameras=names, source="teleop")
+        with rig, arm(f"{run}/leader", "leader") as leader, arm(f"{run}/follower", "follower") as follower:
+            session = TeleopSession(leader=leader, follower=follower, cameras=rig, writer=writer,
+                                    config=TeleopConfig(), clock=MonotonicClock())  # fmt: skip
+            session.prepare()
+            while twin.poll() is None:
+                session.run(max_ticks=30)
+            session.close()
+            faults = list(session.summary.faults)
+        out, _ = twin.communicate(timeout=30)
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+    stats = json.loads(out.strip().splitlines()[-1])
+    sim_scores = []
+    with SimRobot(get_task(task), SimConfig(width=16, height=16, cameras=("head_tip",))) as env:
+        for seed in seeds:
+            sim_scores.append(run_expert_episode(env, seed)[0])
+    return TwinFigures(
+        task=task, seeds=list(seeds), twin_scores=[s["score"] for s in stats["scores"][: len(seeds)]],
+        sim_scores=[float(x) for x in sim_scores], real_time_factor=stats["real_time_factor"],
+        late_ticks=stats["late_ticks"], ticks=stats["ticks"], frames=stats["frames"], size=size,
+        cameras=len(names), wall_s=time.monotonic() - t0, stack_faults=faults,
+    )  # fmt: skip
