@@ -164,7 +164,8 @@ def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "
                 for s in scenarios:
                     mine = [e for e in eps if e.run.variant == v and e.run.scenario == s]
                     base = [e for e in eps if e.run.variant == BASELINE and e.run.scenario == s]
-                    cells.append(_cell(mine, base if base and v != BASELINE else None, ui))
+                    paired = base and v != BASELINE and v not in REFERENCE_FIRST + REFERENCE_LAST
+                    cells.append(_cell(mine, base if paired else None, ui))
                 rows.append(f"<tr><th>{html.escape(v)}</th>{''.join(cells)}</tr>")
             body.append(f'<table class=results data-task="{html.escape(task)}">{"".join(rows)}</table>')
             png = bar_chart(runs, Path(tmp) / f"{task}.png", task)
