@@ -1,6 +1,5 @@
 """The camera mosaic, its H.264 videos (decoded back), the eval videos in MLflow and ``panoptes data view``."""
 
-import argparse
 import json
 from pathlib import Path
 
@@ -8,6 +7,7 @@ import numpy as np
 import pytest
 
 from panoptes.data.synthetic import write_synthetic_dataset
+from panoptes.errors import DataError
 from panoptes.robot.description import Camera, Joint, RobotDescription
 from panoptes.robot.registry import get_robot
 from panoptes.viz.layout import body_groups, mosaic_layout
@@ -129,13 +129,12 @@ def test_sim_eval_writes_one_video_per_episode_and_logs_it(tmp_path):
 
 
 def test_data_view_writes_the_demo_video(tmp_path, capsys):
-    from panoptes.cli import data_view
+    from panoptes.cli.main import build_parser
 
     robot = get_robot("robopanoptes")
     root = tmp_path / "demos"
     write_synthetic_dataset(root, robot, 2, [6, 9], 32, seed=1, dropout=0.2)
-    parser = argparse.ArgumentParser()
-    data_view.register(parser.add_subparsers(dest="command"))
+    parser = build_parser()  # `panoptes data view` as the command line has it
     out = tmp_path / "ep.mp4"
     args = parser.parse_args(["data", "view", str(root), "--episode", "1", "--out", str(out)])
     assert args.func(args) == 0
@@ -146,7 +145,7 @@ def test_data_view_writes_the_demo_video(tmp_path, capsys):
     red = [np.all(np.abs(f.astype(int) - MASKED) < 60, axis=-1).sum() for f in frames]
     assert max(red) > 100
     bad = parser.parse_args(["data", "view", str(root), "--episode", "5", "--out", str(out)])
-    with pytest.raises(IndexError, match="holds 2 episode"):
+    with pytest.raises(DataError, match="holds 2 episode"):
         bad.func(bad)
     manifest = json.loads((root / "manifest.json").read_text())
     from panoptes.viz.episode import demo_video

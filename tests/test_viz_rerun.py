@@ -1,7 +1,6 @@
 """``panoptes data view --rerun``: the recording verifies in rerun's own tool and holds every camera,
 mask and joint series; without the optional extra the error says how to get it."""
 
-import argparse
 import shutil
 import subprocess
 import sys
@@ -14,10 +13,9 @@ from panoptes.robot.registry import get_robot
 
 
 def _parser():
-    from panoptes.cli import data_view
+    from panoptes.cli.main import build_parser
 
-    parser = argparse.ArgumentParser()
-    data_view.register(parser.add_subparsers(dest="command"))
+    parser = build_parser()  # `panoptes data view` as the command line has it
     return parser
 
 

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-DATA_SUBCOMMANDS: tuple[str, ...] = ()  # e.g. "panoptes.cli.data_view"
+DATA_SUBCOMMANDS: tuple[str, ...] = ("panoptes.cli.data_view",)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

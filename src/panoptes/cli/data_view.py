@@ -41,8 +41,4 @@ def _view(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers) -> None:
-    """A minimal ``panoptes data`` group holding only ``view``; the full group (cli/data_cmd.py) calls
-    ``register_view`` itself, and this module leaves BUILTIN_COMMANDS when that lands."""
-    data = subparsers.add_parser("data", help="datasets: look at an episode")
-    register_view(data.add_subparsers(dest="data_command", required=True))
+register_data = register_view  # the hook panoptes.cli.data_cmd.DATA_SUBCOMMANDS calls

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from panoptes.errors import DataError
 from panoptes.robot.description import RobotDescription
 from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer
 from panoptes.viz.video import VideoWriter
@@ -108,10 +109,10 @@ def demo_frames(root: str | Path, episode: int | str, robot: RobotDescription):
     if isinstance(episode, str):  # an episode id (what a recorder hands back)
         ids = [s.episode_id for s in sources]
         if episode not in ids:
-            raise KeyError(f"{root} has no episode {episode!r}; it holds {ids}")
+            raise DataError(f"{root} has no episode {episode!r}; it holds {ids}")
         episode = ids.index(episode)
     if not 0 <= episode < len(sources):
-        raise IndexError(
+        raise DataError(
             f"{root} holds {len(sources)} episode(s) (0..{len(sources) - 1}); there is no episode {episode}"
         )
     src = sources[episode]
