@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("path", type=Path, help="the release's .ckpt (torch.save with dill)")
     p.add_argument("--out", type=Path, required=True, help="the panoptes checkpoint to write")
-    p.add_argument("--robot", default="robopanoptes")
+    p.add_argument("--robot", default="robopanoptes", help="robot description the imported policy drives")
     p.add_argument(
         "--weights",
         choices=["ema_model", "model"],

@@ -42,11 +42,22 @@ USER_ERROR_EXIT = 2
 BUG_EXIT = 1
 
 
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``ArgumentDefaultsHelpFormatter``, except where the default says nothing (None, False) or the
+    help text already explains it ("(default: ...)"): no "(default: None)" after such a text."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "(default" in text or action.default in (None, False) or action.default is argparse.SUPPRESS:
+            return text
+        return super()._get_help_string(action)
+
+
 class HelpfulParser(argparse.ArgumentParser):
     """Every (sub)command shows its defaults in ``--help``; nested subparsers inherit the class."""
 
     def __init__(self, *args, **kwargs) -> None:
-        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
         super().__init__(*args, **kwargs)
 
 
