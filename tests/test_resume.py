@@ -146,6 +146,15 @@ def test_signal_saves_says_how_to_continue_and_exits_nonzero(tmp_path, dataset, 
     assert run.info.status == "KILLED" and run.data.tags["panoptes.stop_reason"] == sig
     ckpt = torch.load(run_dir / "checkpoints" / "resume.ckpt", map_location="cpu", weights_only=True)
     assert ckpt["global_step"] == 3
+    if sig == "SIGTERM":  # continue it from the command line, as the message says (`last`: the newest run)
+        from panoptes.cli.main import main
+
+        argv = ["train", "--resume", "last", "--experiment", str(EXPERIMENTS / "sweep" / "whole_body.yaml")]
+        assert main([*argv, *overrides(tmp_path, dataset, "train.checkpoint_every_n_steps=100")]) == 0
+        assert json.loads((run_dir / "summary.json").read_text())["steps"] == 9
+        assert list((tmp_path / "runs" / "whole_body").iterdir()) == [run_dir]
+        run = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db").get_run(record["mlflow_run_id"])
+        assert run.info.status == "FINISHED"
 
 
 def test_two_processes_open_a_new_sqlite_store_at_once(tmp_path):
