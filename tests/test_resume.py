@@ -176,3 +176,24 @@ def test_two_processes_open_a_new_sqlite_store_at_once(tmp_path):
 
     client = MlflowClient(tracking_uri=uri)
     assert len(client.search_runs([client.get_experiment_by_name("race").experiment_id])) == 3
+
+
+def test_an_exception_marks_the_mlflow_run_failed_at_once(tmp_path, dataset):
+    from lightning.pytorch.callbacks import Callback
+    from mlflow.tracking import MlflowClient
+
+    from panoptes.training.fit import train
+
+    class Boom(Callback):
+        def on_train_batch_end(self, trainer, *a):
+            if trainer.global_step == 2:
+                raise RuntimeError("boom at step 2")
+
+    cfg = load_experiment(EXPERIMENTS / "sweep" / "whole_body.yaml", overrides(tmp_path, dataset))
+    with pytest.raises(RuntimeError, match="boom"):
+        train(cfg, callbacks=[Boom()])
+    (run_dir,) = (tmp_path / "runs" / "whole_body").iterdir()
+    run = MlflowClient(tracking_uri=cfg.tracking.uri).get_run(
+        json.loads((run_dir / "run.json").read_text())["mlflow_run_id"]
+    )
+    assert run.info.status == "FAILED" and run.data.tags["panoptes.stop_reason"] == "RuntimeError: boom at step 2"
