@@ -112,6 +112,7 @@ def test_every_builtin_option_has_help_and_help_shows_defaults(capsys):
     missing = []
 
     def walk(p, where):
+        p.format_help()  # a literal % in a help text would break --help under ArgumentDefaultsHelpFormatter
         for a in p._actions:
             if isinstance(a, argparse._SubParsersAction):
                 for n, sp in a.choices.items():
