@@ -410,9 +410,12 @@ def cmd_twin(args) -> int:
                 f"{twin.run_dir / 'cameras.json'}. Use hardware_drivers/configs/twin.yaml. Ctrl-C ends.",
                 file=sys.stderr, flush=True,
             )  # fmt: skip
-            t0 = time.monotonic()
-            while not twin._stop.is_set():
+            t0, reported = time.monotonic(), 0
+            while twin.error is None and (args.linger or not twin.done.is_set()):
                 time.sleep(0.1)
+                for score in twin.stats.scores[reported:]:
+                    print(json.dumps({"episode": reported, **score}), flush=True)
+                    reported += 1
                 now = time.monotonic() - t0
                 for f in [f for f in faults if f[2] <= now]:
                     faults.remove(f)
@@ -519,6 +522,7 @@ def register(subparsers) -> None:
     twin.add_argument("--overheat", action="append", metavar="JOINT@S[:C]", help="heat a joint at S s to C degC")
     twin.add_argument("--stall-camera", action="append", metavar="CAM@S[:D]", help="stall a camera for D s")
     twin.add_argument("--kill-camera", action="append", metavar="CAM@S", help="kill a camera at S s")
+    twin.add_argument("--linger", action="store_true", help="after --episodes keep the chains up until Ctrl-C")
     twin.add_argument("--figures", action="store_true", help="print the expert-through-twin and real-time figures")
     twin.add_argument("--cameras", type=int, help="render only the first N cameras")
     twin.set_defaults(func=cmd_twin)

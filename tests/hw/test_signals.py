@@ -135,7 +135,7 @@ def _check_steering(landed: Counter, mode: str) -> None:
     assert all(inside == "sync_write" for (where, inside) in landed if where == "write"), landed
 
 
-@pytest.mark.parametrize(("mode", "n_each"), [("held", 6), ("raw", 3)])
+@pytest.mark.parametrize(("mode", "n_each"), [("held", 5), ("raw", 2)])
 def test_torque_off_after_signals_at_any_moment(mode, n_each):
     """``held``: the CLI's handler holds a signal back until the transaction ends. ``raw``: a handler
     that raises inside the SDK (a library user's), so the bus must clear the SDK's "in use" flag

@@ -6,9 +6,11 @@ unchanged teleop stack between the expert leader and the simulated follower, aga
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,9 +75,16 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
     # bus like on the robot and must not share an interpreter lock with the simulated servos.
     twin = subprocess.Popen(
         [sys.executable, "-m", "panoptes.cli.main", "hw", "twin", "--task", task, "--seed", str(seeds[0]),
-         "--episodes", str(len(seeds)), "--size", str(size), "--run-dir", run, "--cameras", str(len(names))],
+         "--episodes", str(len(seeds)), "--size", str(size), "--run-dir", run, "--cameras", str(len(names)),
+         "--linger"],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(twin.stdout), daemon=True).start()
+
+    def episodes_done() -> int:
+        return sum(1 for line in lines if line.startswith('{"episode"'))
+
     try:
         deadline = time.monotonic() + 180
         while not Path(run, "cameras.json").exists():
@@ -90,11 +99,14 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
             session = TeleopSession(leader=leader, follower=follower, cameras=rig, writer=writer,
                                     config=TeleopConfig(), clock=MonotonicClock())  # fmt: skip
             session.prepare()
-            while twin.poll() is None:
+            while twin.poll() is None and episodes_done() < len(seeds):
                 session.run(max_ticks=30)
             session.close()
             faults = list(session.summary.faults)
-        out, _ = twin.communicate(timeout=30)
+        twin.send_signal(signal.SIGTERM)  # the arms are off and closed: now the twin may go
+        twin.wait(timeout=30)
+        time.sleep(0.2)
+        out = "".join(lines)
     finally:
         if twin.poll() is None:
             twin.kill()

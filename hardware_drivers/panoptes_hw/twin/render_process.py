@@ -16,9 +16,10 @@ import numpy as np
 STOP, REQUEST, SEED, STAMP, QPOS = 0, 1, 2, 3, 4
 
 
-def render_main(task: str, overrides: dict, sim: dict, cameras: list[str], block: str, meta: str) -> None:
+def render_main(task: str, overrides: dict, sim: dict, cameras: list[str], block: str, meta: str, owner: int) -> None:
     from panoptes.sim.env import SimConfig, SimRobot
     from panoptes.sim.tasks import get_task
+    from panoptes_hw.cameras.capture import process_alive
     from panoptes_hw.twin.cameras import TwinCameraPublisher
 
     shm = shared_memory.SharedMemory(name=block)
@@ -28,9 +29,13 @@ def render_main(task: str, overrides: dict, sim: dict, cameras: list[str], block
         state = np.ndarray((QPOS + nq,), np.float64, buffer=shm.buf)
         publisher = TwinCameraPublisher(meta, cameras, (env.config.height, env.config.width, 3))
         mj = env._mj
-        seed, done = None, 0.0
+        seed, done, next_check = None, 0.0, 0.0
         try:
             while not state[STOP]:
+                if time.monotonic() > next_check:  # the twin died without a word: so does this process
+                    if not process_alive(owner):
+                        break
+                    next_check = time.monotonic() + 0.5
                 if state[REQUEST] == done:
                     time.sleep(0.001)
                     continue

@@ -110,6 +110,7 @@ class SimTwin:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._ready = threading.Event()
+        self.done = threading.Event()  # the configured number of episodes is over
         self._thread: threading.Thread | None = None
         self.cameras: TwinCameraControl | None = None
         self.expert = None
@@ -161,7 +162,7 @@ class SimTwin:
         sim = {"width": c.width, "height": c.height, "control_hz": c.control_hz}
         self._renderer = mp.get_context("spawn").Process(
             target=render_main, name="twin-renderer", daemon=True,
-            args=(c.task, dict(c.task_overrides), sim, list(self.env.camera_names), self._block.name, str(meta)),
+            args=(c.task, dict(c.task_overrides), sim, list(self.env.camera_names), self._block.name, str(meta), os.getpid()),
         )  # fmt: skip
         self._renderer.start()
         deadline = time.monotonic() + 120.0
@@ -290,7 +291,7 @@ class SimTwin:
         )
         self.episode += 1
         if self.config.episodes is not None and self.episode >= self.config.episodes:
-            self._stop.set()
+            self.done.set()  # the simulation goes on (the arm holds) until stop()
 
     def _follower_ready(self) -> bool:
         """The follower holds torque and the simulated arm is at home: an episode may start."""
@@ -317,7 +318,9 @@ class SimTwin:
                 self.env.step_control()
                 self._snapshot()
                 self._heat(period)
-                if self.phase == "episode":
+                if self.done.is_set():
+                    self.leader.set_hand_positions(self.to_ticks(home))
+                elif self.phase == "episode":
                     self._leader_follows()
                     tick_in_episode += 1
                     if tick_in_episode >= episode_ticks or (self.expert is not None and self.expert.done):
