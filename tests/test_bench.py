@@ -114,3 +114,10 @@ def test_bench_contention_compares_with_and_without_a_busy_core(capsys):
     assert record["figure"] == "chunk_s" and record["variant"] == "busy1"
     assert record["ratio"]["vs_quiet"] > 0 and "met" in record["target"]
     assert record["extra"]["threads_quiet"] == [1] and record["extra"]["threads_contended"] == [1]
+
+
+def test_bench_precision_reports_the_bf16_action_difference(capsys):
+    records = figures(capsys, "precision", "--repeats", "2")
+    assert variants(records, "action_diff_vs_fp32_rad") == {"auto", "bf16", "bf16-unprepared"}
+    bf16 = next(r for r in records if r["variant"] == "bf16")
+    assert 0 <= bf16["extra"]["max_rad"] < 1.0 and bf16["config"]["engine"]["encoder_precision"] == "bf16"

@@ -25,6 +25,7 @@ BENCHES = {
     "data": ("panoptes.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
     "sim": ("panoptes.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
     "fk": ("panoptes.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
+    "precision": ("panoptes.bench.precision", "bf16 against fp32 actions of the inference engine", PAPER, 3),
     "contention": (
         "panoptes.bench.contention",
         "training, cache build, chunk and collection with a core busy, against without, same command",
