@@ -29,7 +29,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass
 
@@ -155,17 +154,6 @@ def reset() -> None:
     """Forget the choice (tests; a long-lived process that wants to measure the free cores again)."""
     global _choice
     _choice = None
-
-
-def openmp_state() -> dict[str, str | bool]:
-    """The wait-policy variables and whether torch was imported after them (in time for OpenMP)."""
-    return {
-        **{k: os.environ.get(k, "") for k in WAIT_POLICY_ENV},
-        "torch_imported_first": "torch" in sys.modules and not _set_before_torch,
-    }
-
-
-_set_before_torch = "torch" not in sys.modules
 
 
 def add_argument(parser) -> None:
