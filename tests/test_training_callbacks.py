@@ -25,7 +25,7 @@ def test_closed_loop_eval_logs_scores_and_keeps_best_and_last(tmp_path, dataset,
     result = train(cfg)
     ckpts = result.run_dir / "checkpoints"
     assert (ckpts / "last.ckpt").exists() and (ckpts / BEST).exists()
-    assert sorted(p.name for p in ckpts.iterdir()) == [BEST, "last.ckpt"]  # the candidates are removed
+    assert sorted(p.name for p in ckpts.iterdir()) == [BEST, "last.ckpt", "resume.ckpt"]  # the candidates are removed
     loaded = load_policy(ckpts / BEST)  # a real panoptes checkpoint
     assert loaded.cfg.name == cfg.name
     report = json.loads((result.run_dir / "closed_loop.json").read_text())
