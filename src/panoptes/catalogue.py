@@ -27,7 +27,23 @@ tasks = Registry("tasks", "task", builtins=("panoptes.sim.tasks",))
 # reverse, so a plugin task brings its own expert through the entry-point group ``panoptes.experts``.
 experts = Registry("experts", "expert", builtins=("panoptes.sim.experts",))
 policies = Registry("policies", "policy architecture", builtins=("panoptes.policy.archs",))
+# Callbacks ``train`` adds from the config, built by ``(cfg, run_dir) -> Callback``; the closed-loop one
+# runs the simulator, a room above training, so training finds it here instead of importing it.
+training_callbacks = Registry("training_callbacks", "training callback", builtins=("panoptes.sim.closed_loop",))
 
 
 def registries() -> dict[str, Registry]:
-    return {r.name: r for r in (robots, encoders, pose_encodings, observations, noise_schedulers, tasks, experts, policies)}
+    return {
+        r.name: r
+        for r in (
+            robots,
+            encoders,
+            pose_encodings,
+            observations,
+            noise_schedulers,
+            tasks,
+            experts,
+            policies,
+            training_callbacks,
+        )
+    }

@@ -245,7 +245,7 @@ class TrackingConfig:
 
 @dataclass(kw_only=True)
 class ClosedLoopConfig:
-    """Closed-loop evaluation in the simulator between epochs (training/callbacks.py, ClosedLoopEval):
+    """Closed-loop evaluation in the simulator between epochs (panoptes.sim.closed_loop.ClosedLoopEval):
     a few seeded episodes per scenario every ``every_n_epochs`` epochs and after the last one; logs
     ``eval/score/<scenario>`` and keeps ``best-closed-loop.ckpt`` beside ``last.ckpt``."""
 

@@ -29,7 +29,7 @@ EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cp
 # on 6 seeds at 0.04 rad (1.00 at 0.03, 0.81 at 0.05): a policy's errors of a few hundredths of a radian
 # at joints 0 and 2 lift the flat body, and demonstrations without such states never show the way back.
 DEMO_ACTION_NOISE = 0.04
-# Closed-loop evaluation while training (training/callbacks.py): 2 seeded nominal episodes after epochs 15,
+# Closed-loop evaluation while training (sim/closed_loop.py): 2 seeded nominal episodes after epochs 15,
 # 30 and 45; the final evaluation then uses the checkpoint that scored best (ties: the later one).
 CLOSED_LOOP = ["closed_loop.enabled=true", "closed_loop.every_n_epochs=15", "closed_loop.episodes=2"]
 

@@ -188,14 +188,16 @@ def build_feature_cache(
     for entry, src in zip(manifest["episodes"], episode_sources(root, manifest)):
         wanted[f"{src.episode_id}-{content_key(entry, src.path)}"] = src
     _remove_stale(cfg_dir, set(wanted), cache)
-    todo = sum(s.length for n, s in wanted.items() if not (cfg_dir / n / "episode.json").exists())
-    progress = Progress(todo, f"feature cache ({getattr(encoder, 'name', 'encoder')})", "steps") if todo else None
-    for name, src in wanted.items():
+    for name in wanted:
         final = cfg_dir / name
         problem = cached_episode_problem(final) if (final / "episode.json").exists() else None
         if problem is not None:  # a damaged entry (a truncated file, a disk error): build it again
             log.warning("feature cache entry %s: %s; rebuilding it", final, problem)
             shutil.rmtree(final)
+    todo = sum(s.length for n, s in wanted.items() if not (cfg_dir / n / "episode.json").exists())
+    progress = Progress(todo, f"feature cache ({getattr(encoder, 'name', 'encoder')})", "steps") if todo else None
+    for name, src in wanted.items():
+        final = cfg_dir / name
         if not (final / "episode.json").exists():
             _build_episode(src, final, encoder, settings, jitter, image_hw, cache.stats)
             cache.built.append(src.episode_id)

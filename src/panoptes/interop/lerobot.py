@@ -131,7 +131,6 @@ def video_file(root: Path, info: dict[str, Any], ep: dict[str, Any], key: str) -
 
 
 def lerobot_info(root: str | os.PathLike) -> dict[str, Any]:
-    from panoptes.interop.inspect import folder_bytes
 
     root = Path(root)
     info = read_info(root)
@@ -151,7 +150,7 @@ def lerobot_info(root: str | os.PathLike) -> dict[str, Any]:
         "features": {k: {"dtype": f["dtype"], "shape": f["shape"]} for k, f in info["features"].items()},
         "episodes": [{"id": str(e["episode_index"]), "length": int(e["length"])} for e in episodes],
         "stats": {k: v for k, v in stats.items() if not k.startswith(IMAGE_PREFIX)},
-        "bytes": folder_bytes(root),
+        "bytes": _folder_bytes(root),
     }
 
 
@@ -415,3 +414,7 @@ def _valid_flags(rows, m, valid_names, cameras, i) -> np.ndarray:
     if valid_names:
         return np.array([flags[valid_names.index(c)] if c in valid_names else True for c in cameras])
     return flags
+
+
+def _folder_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())

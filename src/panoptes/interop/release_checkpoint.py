@@ -359,7 +359,7 @@ def import_release_checkpoint(
     path: str | os.PathLike, out: str | os.PathLike, robot: RobotDescription, which: str = "ema_model"
 ) -> ImportResult:
     """Read, map and verify, then write ``out`` in panoptes' checkpoint format."""
-    from panoptes.training.system import CHECKPOINT_KEY, checkpoint_metadata
+    from panoptes.training.checkpoint import CHECKPOINT_KEY, checkpoint_metadata
 
     ckpt = read_release_checkpoint(path)
     policy, cfg, acc, notes = build_release_policy(ckpt, robot, which)

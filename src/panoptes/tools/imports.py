@@ -24,15 +24,17 @@ PACKAGE = "panoptes"
 
 # Bottom first. A room not listed here is reported as unplaced (add it where it belongs).
 LAYERS: tuple[tuple[str, ...], ...] = (
+    ("__version__", "errors", "signals", "threads", "progress", "processes"),
     ("registry", "catalogue", "config", "tools"),
     ("robot", "observations"),
     ("data",),
     ("encoders", "pose"),
     ("policy",),
     ("runtime",),
+    ("viz",),
     ("training",),
     ("sim",),
-    ("report", "bench", "ablations", "demo", "cli"),
+    ("interop", "report", "bench", "stages", "ablations", "demo", "cli"),
 )
 
 

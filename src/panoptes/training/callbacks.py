@@ -1,32 +1,21 @@
-"""Lightning callbacks of panoptes' own: one line per epoch for logs, and closed-loop evaluation
-between epochs.
+"""Lightning callbacks of panoptes' own: one line per epoch for logs; and how ``train`` finds the
+closed-loop evaluation between epochs (``panoptes.sim.closed_loop``, a room above, registered in
+``panoptes.catalogue.training_callbacks``).
 
 ``EpochLine`` prints the epoch's training and validation loss, the optimiser steps per second and the
 expected time left, one line per epoch, where a progress bar cannot draw (a log file, CI).
-
-``ClosedLoopEval`` runs ``panoptes.sim.evaluate.evaluate`` every ``every_n_epochs`` epochs on a few
-seeded episodes per scenario, in the training process between epochs, through the same path as
-``panoptes sim eval``: it saves the current checkpoint (EMA weights, as deployed), loads it into the
-inference engine and rolls it out in the simulator. It logs ``eval/score/<scenario>`` (and their mean,
-``eval/score``) to the training run, and keeps ``best-closed-loop.ckpt`` beside ``last.ckpt``: the
-checkpoint with the best mean closed-loop score so far. ``closed_loop.json`` in the run folder lists
-every evaluation with its cost.
 """
 
 from __future__ import annotations
 
-import json
-import math
-import shutil
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TextIO
 
 from lightning.pytorch.callbacks import Callback
 
-from panoptes.config import ClosedLoopConfig
+from panoptes import catalogue
 from panoptes.progress import format_seconds
 
 BEST = "best-closed-loop.ckpt"
@@ -79,84 +68,12 @@ class EpochLine(Callback):
         return min(estimates) if estimates else None
 
 
-class ClosedLoopEval(Callback):
-    def __init__(self, settings: ClosedLoopConfig, run_dir: str | Path, task: str) -> None:
-        from panoptes.sim.scenarios import get_scenario
-
-        for s in settings.scenarios:
-            get_scenario(s)  # raises with the known names, before hours of training
-        self.settings = settings
-        self.task = settings.task or task
-        self.run_dir = Path(run_dir)
-        self.best_score = -math.inf
-        self.best_path: Path | None = None
-        self.history: list[dict[str, Any]] = []
-
-    def on_train_epoch_end(self, trainer, pl_module) -> None:
-        epoch = trainer.current_epoch + 1
-        last = trainer.max_epochs is not None and epoch >= trainer.max_epochs
-        if epoch % self.settings.every_n_epochs and not last:
-            return
-        self.evaluate_now(trainer, epoch)
-
-    def evaluate_now(self, trainer, epoch: int) -> dict[str, Any]:
-        from panoptes.sim.evaluate import EvalConfig, evaluate
-
-        s = self.settings
-        ckpt_dir = self.run_dir / "checkpoints"
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        candidate = ckpt_dir / f"closed-loop-epoch{epoch}.ckpt"
-        start = time.perf_counter()
-        trainer.save_checkpoint(candidate)  # every rank takes part; EMA weights and the panoptes entry
-        saved = time.perf_counter()
-        if not trainer.is_global_zero:
-            return {}
-        scores: dict[str, float] = {}
-        try:
-            for scenario in s.scenarios:
-                r = evaluate(
-                    str(candidate),
-                    EvalConfig(task=self.task, scenario=scenario, episodes=s.episodes, seed=s.seed, width=s.size,
-                               height=s.size, task_overrides=dict(s.task_overrides),
-                               out_dir=str(self.run_dir / "closed_loop" / f"epoch{epoch}"), sheets=False,
-                               videos=False, progress=False, variant=f"epoch{epoch}"),
-                )  # fmt: skip
-                scores[scenario] = r["score_mean"]
-            mean = sum(scores.values()) / len(scores)
-            is_best = mean >= self.best_score  # a tie goes to the later, longer-trained checkpoint
-            if is_best:
-                self.best_score = mean
-                self.best_path = ckpt_dir / BEST
-                shutil.copyfile(candidate, self.best_path)
-        finally:
-            candidate.unlink(missing_ok=True)
-        record = {"epoch": epoch, "step": trainer.global_step, "scores": scores, "score": mean,
-                  "best": is_best, "seconds": time.perf_counter() - start,
-                  "checkpoint_s": saved - start, "task": self.task, "settings": asdict(s)}  # fmt: skip
-        self.history.append(record)
-        metrics = {f"eval/score/{k}": v for k, v in scores.items()}
-        metrics["eval/score"] = mean
-        metrics["eval/seconds"] = record["seconds"]
-        if trainer.logger:
-            trainer.logger.log_metrics(metrics, step=trainer.global_step)
-        import torch
-
-        trainer.callback_metrics.update({k: torch.tensor(v) for k, v in metrics.items()})
-        (self.run_dir / "closed_loop.json").write_text(json.dumps(
-            {"best_score": self.best_score, "best_checkpoint": str(self.best_path), "history": self.history},
-            indent=1))  # fmt: skip
-        shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
-        print(f"closed-loop eval at epoch {epoch}: {shown} ({record['seconds']:.1f} s)"
-              + (" - new best" if record["best"] else ""), file=sys.stderr, flush=True)  # fmt: skip
-        return record
-
-
 def panoptes_callbacks(cfg, run_dir: Path, stream: TextIO | None = None) -> list[Callback]:
     """The callbacks ``train`` adds from the config: closed-loop evaluation when ``closed_loop.enabled``,
     and the per-epoch line when there is no terminal to draw a progress bar on (or no bar)."""
     out: list[Callback] = []
     if cfg.closed_loop.enabled:
-        out.append(ClosedLoopEval(cfg.closed_loop, run_dir, cfg.task))
+        out.append(catalogue.training_callbacks.get("closed-loop")(cfg, run_dir))
     stream = stream or sys.stderr
     if not cfg.train.progress_bar or not stream.isatty():
         out.append(EpochLine(stream))  # after ClosedLoopEval: its line shows the epoch's score
