@@ -64,7 +64,8 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
     sysfs = tempfile.mkdtemp()
 
     def arm(port: str, name: str) -> DynamixelArm:
-        c = ArmConfig(name=name, port=port, sysfs_root=sysfs, approach_velocity=2.0)
+        # more retries than on the robot: the twin shares two loaded cores with this process
+        c = ArmConfig(name=name, port=port, sysfs_root=sysfs, approach_velocity=2.0, retries=8)
         cal = identity_calibration(arm=name, model=c.model, ticks_per_turn=4096, servo_ids=c.ids,
                                    joint_names=robot.joint_names)  # fmt: skip
         return DynamixelArm(c, robot, cal)
