@@ -31,8 +31,9 @@ def test_teleop_records_the_expert_through_the_twin_and_faults_reach_the_stack(r
         cams = tuple(CameraConfig(name=n, source="twin", device=str(run / "cameras.json"), width=16, height=16)
                      for n in CAMERAS)  # fmt: skip
         rig = CameraRig(CameraRigConfig(devices=cams, max_age_s=0.5))
-        leader = make_arm(str(run / "leader"), robot, sysfs, name="leader")
-        follower = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0)
+        # more retries than the default: here the twin's servos share one interpreter with this test
+        leader = make_arm(str(run / "leader"), robot, sysfs, name="leader", retries=8)
+        follower = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0, retries=8)
         writer = ShardWriter(tmp_path / "demos", robot=robot, cameras=list(CAMERAS), source="teleop")
         with rig, leader, follower:
             session = TeleopSession(
