@@ -320,8 +320,9 @@ class TeleopSession:
         self._resume(f"{names} answer again; tracking again")
 
     def _resume(self, message: str) -> None:
-        if not self.follower.torque_enabled:
-            self.follower.enable_torque()
+        # Every servo holds where it is now, torque on, verified (a recovery cut short may have
+        # left a rebooted servo limp while the arm still counts its torque as on).
+        self.follower.enable_torque()
         # From where the follower is now, slowly, toward where the leader is now.
         self.follower.approach(lambda: self.leader.read_joints().position, self.clock)
         self._faults = ()

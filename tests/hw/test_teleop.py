@@ -76,10 +76,10 @@ class Rig:
         )
 
 
-def wait_for(condition, timeout_s: float = 15.0) -> None:
+def wait_for(condition, timeout_s: float = 15.0, why=lambda: "") -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
-        assert time.monotonic() < deadline, "timed out waiting for the session"
+        assert time.monotonic() < deadline, f"timed out waiting for the session {why()}"
         time.sleep(0.02)
 
 
@@ -195,7 +195,7 @@ def test_fault_and_ctrl_c_leave_the_episode_for_the_user_to_keep_or_drop(robot, 
         assert "overheating" in session.summary.faults[0] and "78 °C" in session.summary.faults[0]
         rig.follower_chain.set_temperature(2, 40)
         session.events.put(TeleopEvent.RECOVER)  # reboot servo 2, approach the leader, track again
-        wait_for(lambda: session.state is SessionState.IDLE)
+        wait_for(lambda: session.state is SessionState.IDLE, why=lambda: (session.state, session._message))
         assert not rig.follower.read_state().faults and rig.follower_chain.log.reboots[-1][1] == 2
         session.events.put(TeleopEvent.QUIT)
         thread.join(timeout=5)
@@ -244,7 +244,7 @@ def test_r_while_hot_and_a_silent_servo_keep_the_session_faulted_then_resume(rob
         assert len(fc.log.goal_writes) == goals  # nothing moves while faulted
         fc.set_temperature(2, 40)
         session.events.put(TeleopEvent.RECOVER)  # pressed again later, cooled: tracking again
-        wait_for(lambda: session.state is SessionState.IDLE)
+        wait_for(lambda: session.state is SessionState.IDLE, why=lambda: (session.state, session._message))
         assert len(fc.log.reboots) == 2
 
         fc.silence(6)  # a loose cable
