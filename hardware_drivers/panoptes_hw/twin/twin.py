@@ -74,7 +74,9 @@ class TwinStats:
 def make_expert(task, env, seed: int):
     """The task's scripted expert for ``seed``, made as ``panoptes sim collect`` makes it (the one
     place the twin gets an expert)."""
-    expert = task.make_expert(np.random.default_rng(seed + 7919))
+    from panoptes.sim.experts import make_expert as registered_expert
+
+    expert = registered_expert(task, np.random.default_rng(seed + 7919))
     expert.reset(env.model, env.data, env.read_joints().position)
     return expert
 
