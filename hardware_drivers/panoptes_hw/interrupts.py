@@ -18,17 +18,17 @@ import signal
 import threading
 from dataclasses import dataclass
 
+from panoptes import signals
+
 HANDLED = (signal.SIGINT, signal.SIGTERM)
 
 
-class Interrupted(KeyboardInterrupt):
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = int(signum)
+class Interrupted(signals.Interrupted):
+    """panoptes' own ``Interrupted`` (so ``panoptes``' command line reports it and exits 130/143
+    the same way), raised by this module's handler."""
 
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
 
 
 @dataclass
