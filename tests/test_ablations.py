@@ -26,36 +26,59 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     argv = [
         "--task", "sweep", "--variants", "whole_body", "top_down", "--seeds", "3", "--episodes", "2",
         "--eval-episodes", "1", "--scenarios", "nominal", "--size", "32", "--episode-seconds", "1.5",
-        "--workers", "1", "--minutes", "2", "--profile", str(profile), "--mlflow-uri", uri,
-        "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+        "--workers", "1", "--steps", "3", "--profile", str(profile), "--mlflow-uri", uri, "--sim-task", "sweep-easy",
+        "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--engine", "local",
     ]  # fmt: skip
     assert ablations.main(argv) == 0
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     trained = client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])
     assert sorted(r.data.tags["panoptes.variant"] for r in trained) == ["top_down", "whole_body"]
-    assert {r.data.params["train.max_minutes"] for r in trained} == {"2.0"}
-    assert all(r.data.tags["panoptes.task"] == "sweep-easy" for r in trained)  # the CPU default scene
-
-    n_evals = len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id]))
+    # equal steps: the budget is the step count, the profile's epoch cap lifted; steps and minutes recorded
+    assert {r.data.params["train.max_steps"] for r in trained} == {"3"}
+    assert {r.data.params["train.max_epochs"] for r in trained} == {str(ablations.NO_EPOCH_CAP)}
+    assert {r.data.params["protocol.compute_rule"] for r in trained} == {"equal steps (3)"}
+    assert all(r.data.metrics["train/steps"] == 3 and r.data.metrics["train/minutes"] > 0 for r in trained)
+    assert all(r.data.tags["panoptes.task"] == "sweep-easy" for r in trained)
+    evals = client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id])
+    assert {r.data.params["seed"] for r in evals} == {"100000"}  # every cell on the same evaluation seeds
+    ids = {r.info.run_id for r in trained}  # each evaluation names its training run; reference rows none
+    assert {r.data.tags.get("panoptes.train_run") for r in evals} == {None, *ids}
+    n_evals = len(evals)
 
     # Run again: every finished cell and evaluation is found on disk, skipped and said so.
     capsys.readouterr()
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
     assert out.count("training already finished in") == 2 and out.count("(skipped)") == 2 + 4
+    assert "4 cells" in out and "2 skipped (finished), 0 resumed, 0 trained" in out
     # A cell that stopped half-way (no summary yet) resumes in its own folder and MLflow run.
     (whole_body,) = (tmp_path / "out" / "runs" / "whole_body").iterdir()
     (whole_body / "summary.json").unlink()
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
     assert f"resuming the half-trained run {whole_body}" in out and (whole_body / "summary.json").exists()
+    assert "1 skipped (finished), 1 resumed, 0 trained" in out
     assert len(client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])) == 2
     assert len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id])) == n_evals
 
     written = write_report(uri, "panoptes-eval", tmp_path / "report")
     md = written["markdown"].read_text()
-    rows = [ln.split("|")[1].strip() for ln in md.splitlines() if ln.startswith("| ") and "variant" not in ln]
+    scores, paired = md.split("Paired difference from whole_body")
+    rows = [ln.split("|")[1].strip() for ln in scores.splitlines() if ln.startswith("| ") and "variant" not in ln]
     assert rows[0] == "expert (upper bound)" and rows[-1] == "do-nothing (lower bound)"
     assert sorted(rows[1:-1]) == ["top_down", "whole_body"]
+    assert " 3 steps, " in scores and "| top_down | " in paired and "(1 vs 1 runs, 1 seeds)" in paired
     assert written["sweep-easy"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_default_protocol():
+    args = ablations.parse_args([])
+    assert args.seeds == [0, 1, 2] and args.eval_episodes == 10 and args.scenarios == ["nominal", "camera-dropout"]
+    assert args.engine == "ray" and args.parallel == 1 and args.minutes is None
+    cells = ablations.plan(args, "sweep", ablations.Path("data/x"))
+    trained = [c for c in cells if c.seed is not None]
+    assert len(trained) == 7 * 3 and [c.variant for c in cells[:2]] == ["expert", "do-nothing"]
+    assert {c.sim_task for c in cells} == {"sweep"} and {c.eval_seed for c in cells} == {100_000}
+    assert all(f"train.max_steps={ablations.DEFAULT_STEPS}" in c.overrides for c in trained)
+    assert all(c.mlflow_uri.startswith("sqlite:////") for c in cells)  # absolute: a worker may run elsewhere

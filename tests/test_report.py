@@ -1,4 +1,4 @@
-"""``panoptes report``: MLflow evaluation runs -> Markdown table (mean and spread over seeds) + PNG."""
+"""``panoptes report``: MLflow evaluation runs -> Markdown table (mean and bootstrap interval over seeds) + PNG."""
 
 import numpy as np
 
@@ -35,10 +35,10 @@ def test_report_table_and_chart(tmp_path):
     written = write_report(uri, "eval-test", tmp_path / "report")
     md = written["markdown"].read_text()
     lines = [ln for ln in md.splitlines() if ln.startswith("|")]
-    assert lines[0] == "| variant | nominal | camera-dropout |"
-    assert lines[2].startswith("| expert (upper bound) | 95.0 ± 5.0 (n=2)")
-    assert lines[-1].startswith("| do-nothing (lower bound) | 0.0 ± 0.0 (n=2) | – |")
-    assert "| whole-body | 70.0 ± 10.0 (n=2) | 60.0 ± 10.0 (n=2) |" in md
+    assert lines[0] == "| variant | nominal | camera-dropout | training: steps, minutes (per run) |"
+    assert lines[2].startswith("| expert (upper bound) | 95.0 [90.0, 100.0] (n=2×1)")
+    assert lines[-1].startswith("| do-nothing (lower bound) | 0.0 [0.0, 0.0] (n=2×1) | – |")
+    assert "| whole-body | 70.0 [60.0, 80.0] (n=2×1) | 60.0 [50.0, 70.0] (n=2×1) | – |" in md
     png = written["sweep"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 

@@ -1,34 +1,47 @@
-"""``make ablations TASK=sweep SEEDS="0 1 2"``: the paper's variants for one task, trained and evaluated.
+"""``make ablations TASK=sweep``: the paper's variants for one task, trained and evaluated as a matrix.
 
-For each variant (whole_body, top_down, head, neck, resnet_scratch, no_pose, no_blink for sweep) and
-each seed: train ``experiments/<task>/<variant>.yaml`` under the cpu compute profile, then evaluate the
-checkpoint closed-loop on each scenario. On this 2-core CPU every training run gets the same
-wall-clock budget (``--minutes``, Lightning's Timer; the cpu profile's epoch cap still applies), so
-the variants are compared at equal compute, and the sweep matrix runs on the ``sweep-easy`` scene by
-default (the demo's scene: 8 blocks, no shelf); ``--sim-task sweep`` runs the paper's 24-block scene.
-Training runs go to the MLflow experiment
-``panoptes-ablations-<task>``, evaluations to ``panoptes-eval`` (tagged with variant and seed), where
-``panoptes report`` groups them: mean and spread over seeds per variant and scenario, with the expert
-and do-nothing reference rows.
+The matrix is a set of *cells*: one per (variant, training seed), which trains
+``experiments/<task>/<variant>.yaml`` under the compute profile and then evaluates the checkpoint
+closed-loop on each scenario, plus one *reference* cell per reference row (scripted expert,
+do-nothing). Cells run on an engine (``panoptes.matrix``): Ray by default (a local Ray on this
+machine; ``--address`` or ``RAY_ADDRESS`` for a cluster), or ``--engine local`` (in this process,
+one after another). The design note is ``docs/ablations.md``.
 
-Run again, it continues: finished (variant, seed) cells and evaluations are found on disk and skipped
-(said so), a half-trained cell resumes (see ``panoptes.demo.train_or_reuse``). SIGINT/SIGTERM stop it
-with what was kept and exit 130/143.
+The protocol (the defaults; ``docs/ablations.md`` says why):
+- 3 training seeds per variant, 10 evaluation episodes per cell and scenario (nominal,
+  camera-dropout), every cell on the same evaluation seeds (``--eval-seed`` + k), so comparisons
+  with whole_body are paired episode by episode;
+- equal training *steps* for every variant (``--steps``; the epoch cap is lifted), the paper's rule;
+  the minutes each run took are recorded beside the steps (MLflow metrics ``train/steps`` and
+  ``train/minutes`` of the training run, which each evaluation run names in its tag
+  ``panoptes.train_run``, and the report's compute column). ``--minutes`` switches to equal wall-clock;
+- the sweep matrix runs on the paper's 24-block ``sweep`` scene with its low shelf.
+
+Training runs go to the MLflow experiment ``panoptes-ablations-<task>``, evaluations to
+``panoptes-eval`` (tagged with variant and seed), where ``panoptes report`` turns them into the table
+with bootstrap intervals and paired differences. One MLflow store for every cell: ``--mlflow-uri``
+(a sqlite file here, a tracking server's ``http://`` URI on a cluster).
+
+Run again, it continues: finished cells and evaluations are found on disk and skipped, a half-trained
+cell resumes (``panoptes.stages``, through ``panoptes.demo.train_or_reuse``), each said so.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from panoptes.demo import DEMO_ACTION_NOISE, evaluate_or_reuse, train_or_reuse
 from panoptes.errors import ConfigError
 from panoptes.signals import exit_code, signal_name
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
-DEFAULT_SIM_TASK = {"sweep": "sweep-easy"}  # what trains to a working policy in minutes on 2 cores
 # Under the cpu profile, a variant that trains its encoder on raw frames (no feature cache) gets a
 # smaller batch: 64 windows x 42 frames through a ResNet-34 would need tens of GB of activations.
 CPU_PROFILE_ADJUST = {"resnet_scratch": ["data.batch_size=8"]}
@@ -37,84 +50,229 @@ VARIANTS = {
     "unbox": ["whole_body", "top_down", "head", "no_pose", "no_blink"],
     "stow": ["whole_body", "top_down", "head", "no_pose", "no_blink"],
 }
+REFERENCES = ("expert", "do-nothing")  # panoptes.sim.evaluate.EXPERT / DO_NOTHING
+# The demo's whole-body policy, the one configuration known to work closed-loop here, trained 2,385
+# steps (README, "What make demo does"): every variant gets that many.
+DEFAULT_STEPS = 2400
+NO_EPOCH_CAP = 1_000_000  # with equal steps, the profile's epoch cap must not stop a run first
+
+
+@dataclass(frozen=True, kw_only=True)
+class CellSpec:
+    """Everything one cell needs, picklable: a worker process (or a Ray node) runs it from this alone."""
+
+    variant: str  # a variant of the task, or a reference row
+    seed: int | None  # training seed; None for a reference row
+    experiment: str | None  # experiment file; None for a reference row
+    overrides: tuple[str, ...] = ()
+    profile: str | None = None
+    sim_task: str
+    scenarios: tuple[str, ...]
+    eval_episodes: int
+    eval_seed: int
+    size: int
+    task_overrides: dict[str, Any] = field(default_factory=dict)
+    out: str
+    mlflow_uri: str
+    compute_rule: str
+
+    @property
+    def name(self) -> str:
+        return self.variant if self.seed is None else f"{self.variant}/seed{self.seed}"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m panoptes.ablations", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="sweep", choices=sorted(VARIANTS))
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds per variant")
     p.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
-    p.add_argument("--sim-task", default=None, help="simulator task (default: sweep-easy for sweep, else the task)")
-    p.add_argument("--episodes", type=int, default=16, help="demonstrations to collect when the dataset is missing")
-    p.add_argument("--eval-episodes", type=int, default=3)
-    p.add_argument("--minutes", type=float, default=5.0, help="wall-clock training budget per run (0: none)")
+    p.add_argument(
+        "--sim-task", default=None, help="simulator task (default: the task; sweep: the 24-block shelf scene)"
+    )
+    p.add_argument("--episodes", type=int, default=64, help="demonstrations to collect when the dataset is missing")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per cell and scenario")
+    p.add_argument("--eval-seed", type=int, default=100_000, help="episode k of every cell uses this + k (paired)")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="training steps per run (equal-steps rule)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="equal wall-clock instead: this many minutes per run (the epoch cap still applies)")  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="collection processes")
     p.add_argument("--episode-seconds", type=float, default=None, help="shorter sim episodes (tests)")
     p.add_argument("--action-noise", type=float, default=DEMO_ACTION_NOISE, help="DART noise while collecting (rad)")
     p.add_argument("--scenarios", nargs="+", default=["nominal", "camera-dropout"])
     p.add_argument("--size", type=int, default=96)
-    p.add_argument("--profile", default=str(EXPERIMENTS / "cpu.yaml"))
-    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db")
+    p.add_argument("--profile", default=str(EXPERIMENTS / "cpu.yaml"), help="compute profile ('none': the paper's)")
+    p.add_argument("--mlflow-uri", default="sqlite:///mlflow.db", help="one store for every cell (or http://server)")
     p.add_argument("--out", default="outputs/ablations")
     p.add_argument("--data", default=None, help="dataset folder (default data/ablations-<sim task>)")
-    p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.max_epochs=5")
+    p.add_argument("--engine", default="ray", choices=["ray", "local"],
+                   help="ray: cells as Ray tasks (local Ray, or --address); local: in this process, in turn")  # fmt: skip
+    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a local Ray)")
+    p.add_argument("--parallel", type=int, default=1,
+                   help="cells at once on a local Ray (default 1 on this 2-core CPU: see docs/ablations.md)")  # fmt: skip
+    p.add_argument("--cell-cpus", type=float, default=2, help="CPUs each cell reserves (Ray)")
+    p.add_argument("--cell-gpus", type=float, default=0, help="GPUs each cell reserves (Ray), e.g. 1 on a GPU cluster")
+    p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.accelerator=gpu")
     return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from panoptes.config import load_experiment
-    from panoptes.sim.collect import CollectConfig, collect
-    from panoptes.sim.evaluate import DO_NOTHING, EXPERT, EvalConfig
-
-    sim_task = args.sim_task or DEFAULT_SIM_TASK.get(args.task, args.task)
+def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
+    """The matrix's cells: the reference rows first (cheap), then every (variant, seed)."""
     variants = args.variants or VARIANTS[args.task]
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
         raise ConfigError(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
-    task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
-    data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
-    if not (data / "manifest.json").exists():
-        print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
-        summary = collect(
-            CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size,
-                          workers=args.workers, task_overrides=task_overrides, action_noise=args.action_noise)
-        )  # fmt: skip
-        if summary.interrupted:
-            print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
-                  f"episode(s) are kept in {data}; delete the folder or collect the rest into it", file=sys.stderr)  # fmt: skip
-            return exit_code(summary.signum)
-
-    def run_eval(spec: str, label: str, scenario: str, seed: int | None) -> None:
-        r = evaluate_or_reuse(
-            spec,
-            EvalConfig(task=sim_task, scenario=scenario, episodes=args.eval_episodes, width=args.size,
-                       height=args.size, task_overrides=task_overrides, out_dir=str(Path(args.out) / "eval" / f"seed{seed}"),
-                       mlflow_uri=args.mlflow_uri, experiment="panoptes-eval", variant=label,
-                       tags={} if seed is None else {"panoptes.train_seed": str(seed)}),
-        )  # fmt: skip
-        print(f"  {label:<16} seed {seed}  {scenario:<16} score {r['score_mean']:.3f}")
-
-    for scenario in args.scenarios:
-        for ref in (EXPERT, DO_NOTHING):
-            run_eval(ref, ref, scenario, None)
-    budget = [f"train.max_minutes={args.minutes}"] if args.minutes > 0 else []
-    adjust = CPU_PROFILE_ADJUST if Path(args.profile).resolve() == (EXPERIMENTS / "cpu.yaml").resolve() else {}
+    if args.minutes is not None:
+        rule, budget = f"equal wall-clock ({args.minutes} min)", [f"train.max_minutes={args.minutes}"]
+    else:
+        rule, budget = (
+            f"equal steps ({args.steps})",
+            [f"train.max_steps={args.steps}", f"train.max_epochs={NO_EPOCH_CAP}"],
+        )
+    profile = None if args.profile == "none" else str(Path(args.profile).resolve())
+    adjust = CPU_PROFILE_ADJUST if profile == str((EXPERIMENTS / "cpu.yaml").resolve()) else {}
+    out, uri = str(Path(args.out).resolve()), _absolute_uri(args.mlflow_uri)
+    common = dict(sim_task=sim_task, scenarios=tuple(args.scenarios), eval_episodes=args.eval_episodes,
+                  eval_seed=args.eval_seed, size=args.size, out=out, mlflow_uri=uri, compute_rule=rule,
+                  task_overrides={} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds})  # fmt: skip
+    cells = [CellSpec(variant=ref, seed=None, experiment=None, **common) for ref in REFERENCES]
     for variant in variants:
         for seed in args.seeds:
-            cfg = load_experiment(
-                EXPERIMENTS / args.task / f"{variant}.yaml",
-                [f"task={sim_task}", f"data.path={data}", f"train.seed={seed}", f"tracking.uri={args.mlflow_uri}",
-                 f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={args.out}/runs",
-                 "train.progress_bar=false", *budget, *adjust.get(variant, []), *args.overrides],
-                profiles=[args.profile],
-            )  # fmt: skip
-            result = train_or_reuse(cfg, tags={"panoptes.variant": variant, "panoptes.seed": str(seed)})
-            print(f"{variant} seed {seed}: {result.checkpoint}")
-            for scenario in args.scenarios:
-                run_eval(str(result.checkpoint), variant, scenario, seed)
-    print("\nnext: panoptes report   (reads the 'panoptes-eval' runs from", args.mlflow_uri + ")")
+            overrides = (f"task={sim_task}", f"data.path={data.resolve()}", f"train.seed={seed}", f"tracking.uri={uri}",
+                         f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={out}/runs",
+                         "train.progress_bar=false", *budget, *adjust.get(variant, []), *args.overrides)  # fmt: skip
+            cells.append(CellSpec(variant=variant, seed=seed, experiment=str(EXPERIMENTS / args.task / f"{variant}.yaml"),
+                                  overrides=overrides, profile=profile, **common))  # fmt: skip
+    return cells
+
+
+def _absolute_uri(uri: str) -> str:
+    """A relative sqlite path means the driver's folder; a worker may run elsewhere."""
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        return "sqlite:///" + str(Path(uri.removeprefix("sqlite:///")).resolve())
+    return uri
+
+
+def run_cell(spec: CellSpec) -> dict[str, Any]:
+    """Train (or reuse, or resume) one cell and evaluate it on every scenario. -> what happened."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from panoptes.sim.evaluate import EvalConfig
+
+    record: dict[str, Any] = {"cell": spec.name, "variant": spec.variant, "seed": spec.seed, "evals": []}
+    policy, tags = spec.variant, {}
+    if spec.experiment is not None:
+        record.update(_train(spec))
+        policy = record["checkpoint"]
+        tags = {"panoptes.train_seed": str(spec.seed), "panoptes.compute_rule": spec.compute_rule}
+        if record.get("mlflow_run_id"):  # the report reads the run's steps and minutes from there
+            tags["panoptes.train_run"] = record["mlflow_run_id"]
+    for scenario in spec.scenarios:
+        sub = "reference" if spec.seed is None else f"seed{spec.seed}"
+        cfg = EvalConfig(task=spec.sim_task, scenario=scenario, episodes=spec.eval_episodes, seed=spec.eval_seed,
+                         width=spec.size, height=spec.size, task_overrides=dict(spec.task_overrides),
+                         out_dir=str(Path(spec.out) / "eval" / sub), mlflow_uri=spec.mlflow_uri,
+                         experiment="panoptes-eval", variant=spec.variant, tags=tags)  # fmt: skip
+        t = time.perf_counter()
+        r = evaluate_or_reuse(policy, cfg)
+        record["evals"].append(
+            {"scenario": scenario, "score_mean": r["score_mean"], "minutes": (time.perf_counter() - t) / 60}
+        )
+    return record
+
+
+def _train(spec: CellSpec) -> dict[str, Any]:
+    """Train, resume or reuse the cell's run. Its minutes are the sum of its fit segments (a resumed run
+    adds the time before the stop; a segment cut short by SIGKILL is lost), kept in ``segments.json``."""
+    from panoptes.config import load_experiment
+    from panoptes.stages import finished_run, unfinished_run
+
+    cfg = load_experiment(spec.experiment, list(spec.overrides), profiles=[spec.profile] if spec.profile else [])
+    done = finished_run(cfg) is not None
+    half = None if done else unfinished_run(cfg)
+    status = "skipped (finished)" if done else "resumed" if half is not None else "trained"
+    t = time.perf_counter()
+    try:
+        result = train_or_reuse(cfg, tags={"panoptes.variant": spec.variant, "panoptes.seed": str(spec.seed)})
+    except BaseException:
+        stopped = unfinished_run(cfg)
+        if stopped is not None:
+            _add_segment(stopped, time.perf_counter() - t)
+        raise
+    if status == "skipped (finished)":
+        seconds = sum(_segments(result.run_dir)) or result.seconds
+    else:
+        seconds = _add_segment(result.run_dir, result.seconds)
+        if result.mlflow_run_id:
+            import mlflow
+
+            client = mlflow.MlflowClient(tracking_uri=spec.mlflow_uri)
+            client.log_param(result.mlflow_run_id, "protocol.compute_rule", spec.compute_rule)
+            client.log_metric(result.mlflow_run_id, "train/steps", result.steps)
+            client.log_metric(result.mlflow_run_id, "train/minutes", seconds / 60)
+    return {"status": status, "checkpoint": str(result.checkpoint), "steps": result.steps, "minutes": seconds / 60,
+            "mlflow_run_id": result.mlflow_run_id}  # fmt: skip
+
+
+def _segments(run_dir: Path) -> list[float]:
+    try:
+        return json.loads((Path(run_dir) / "segments.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+
+
+def _add_segment(run_dir: Path, seconds: float) -> float:
+    """Append one fit segment's seconds to the run's ledger. -> the run's total seconds."""
+    segments = [*_segments(run_dir), seconds]
+    (Path(run_dir) / "segments.json").write_text(json.dumps(segments))
+    return sum(segments)
+
+
+def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> int | None:
+    """Collect the demonstrations once, in this process, before any cell: every cell trains on them."""
+    from panoptes.sim.collect import CollectConfig, collect
+
+    if (data / "manifest.json").exists():
+        return None
+    print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
+    task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+    summary = collect(
+        CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size,
+                      workers=args.workers, task_overrides=task_overrides, action_noise=args.action_noise)
+    )  # fmt: skip
+    if summary.interrupted:
+        print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
+              f"episode(s) are kept in {data}; delete the folder or collect the rest into it", file=sys.stderr)  # fmt: skip
+        return exit_code(summary.signum)
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    from panoptes.matrix import make_engine
+
+    args = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sim_task = args.sim_task or args.task
+    data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
+    cells = plan(args, sim_task, data)
+    stopped = collect_if_missing(args, sim_task, data)
+    if stopped is not None:
+        return stopped
+    engine = make_engine(args.engine, address=args.address, parallel=args.parallel, cpus=args.cell_cpus,
+                         gpus=args.cell_gpus)  # fmt: skip
+    print(f"{len(cells)} cells on {engine.describe()}; training rule: {cells[-1].compute_rule}")
+    t0, records = time.perf_counter(), []
+    for record in engine.run(run_cell, cells):
+        records.append(record)
+        train = (
+            f"{record['status']}, {record['steps']} steps, {record['minutes']:.1f} min; " if "status" in record else ""
+        )
+        scores = ", ".join(f"{e['scenario']} {e['score_mean']:.3f}" for e in record["evals"])
+        print(f"cell {record['cell']}: {train}{scores}", flush=True)
+    counts = {s: sum(r.get("status") == s for r in records) for s in ("skipped (finished)", "resumed", "trained")}
+    print(
+        f"\n{len(records)} cells in {(time.perf_counter() - t0) / 60:.1f} min: "
+        + ", ".join(f"{n} {s}" for s, n in counts.items())
+    )
+    print("next: panoptes report --mlflow-uri", cells[0].mlflow_uri, "  (reads the 'panoptes-eval' runs)")
     return 0
 
 

@@ -6,9 +6,10 @@ replacement, then the episodes inside each drawn run, and takes the percentile i
 resampled score (Davison & Hinkley's two-stage bootstrap). With one run it is the plain bootstrap over
 episodes; with one episode per run, over seeds.
 
-``paired_difference`` compares a variant with a baseline on the same evaluation episodes (the same
-episode seeds start from the same scene): the per-seed difference of the two means, bootstrapped over
-the seeds both have.
+``paired_difference_runs`` (what the reports use) compares a variant with a baseline (whole_body)
+on the same evaluation episodes (the same episode seed starts the same scene): the episode seeds are
+drawn once for both sides, the training seeds of each side independently. ``paired_difference`` is
+the one-level form: per-seed differences of the two means, bootstrapped over the seeds both have.
 """
 
 from __future__ import annotations
@@ -67,3 +68,41 @@ def paired_difference(
     diffs = [[float(np.mean(variant[s]) - np.mean(baseline[s]))] for s in common]
     iv = bootstrap_ci([[d[0] for d in diffs]], level=level, n_boot=n_boot, seed=seed)
     return Interval(mean=iv.mean, low=iv.low, high=iv.high, n_runs=len(common), n_episodes=len(common), level=level)
+
+
+def paired_difference_runs(
+    variant: Sequence[Mapping[int, float]],
+    baseline: Sequence[Mapping[int, float]],
+    *,
+    level: float = 0.95,
+    n_boot: int = 4000,
+    seed: int = 0,
+) -> Interval | None:
+    """The difference of two cells' scores, paired on evaluation seed, with a two-level interval.
+
+    Each side is its runs (one per training seed), each run ``episode seed -> score``. Only the episode
+    seeds every run of both sides has count. The statistic is mean(variant) - mean(baseline) over those
+    seeds. A bootstrap replicate draws the episode seeds once, with replacement, for both sides (the
+    pairing: the same scenes), and each side's training seeds independently (they are different
+    training runs). -> None when the sides share no episode seed."""
+    runs = [*variant, *baseline]
+    if not variant or not baseline:
+        return None
+    common = sorted(set.intersection(*(set(r) for r in runs)))
+    if not common:
+        return None
+    v = np.array([[r[s] for s in common] for r in variant], float)  # (R_v, S)
+    b = np.array([[r[s] for s in common] for r in baseline], float)  # (R_b, S)
+    rng = np.random.default_rng(seed)
+    episodes = rng.integers(0, len(common), size=(n_boot, len(common)))  # (B, S): shared by both sides
+
+    def side(x: np.ndarray) -> np.ndarray:
+        per_run = x[:, episodes].mean(axis=2).T  # (B, R): each run's mean over the drawn episodes
+        pick = rng.integers(0, x.shape[0], size=(n_boot, x.shape[0]))
+        return np.take_along_axis(per_run, pick, axis=1).mean(axis=1)  # (B,)
+
+    stat = side(v) - side(b)
+    alpha = (1.0 - level) / 2
+    low, high = np.quantile(stat, [alpha, 1.0 - alpha])
+    return Interval(mean=float(v.mean() - b.mean()), low=float(low), high=float(high), n_runs=len(variant),
+                    n_episodes=len(common), level=level)  # fmt: skip

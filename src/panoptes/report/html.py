@@ -13,49 +13,11 @@ import base64
 import html
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from panoptes.report.bootstrap import Interval, bootstrap_ci, paired_difference
-from panoptes.report.render import REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, bar_chart
-from panoptes.report.results import EvalRun, read_runs
-
-BASELINE = "whole_body"
-
-
-@dataclass(kw_only=True)
-class RunEpisodes:
-    run: EvalRun
-    experiment_id: str
-    seeds: list[int]  # episode seeds, in episode order
-    scores: list[float]
-    videos: dict[int, str] = field(default_factory=dict)  # episode index -> artifact path
-
-
-def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
-    """Each run's episode scores (metric ``episode_score`` by step), episode seeds and logged videos."""
-    import mlflow
-
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    out = []
-    for r in runs:
-        info = client.get_run(r.run_id)
-        history = sorted(client.get_metric_history(r.run_id, "episode_score"), key=lambda m: m.step)
-        first = int(info.data.params.get("seed", 0))
-        videos = {}
-        for a in client.list_artifacts(r.run_id):
-            if a.path.endswith(".mp4") and a.path.startswith("episode"):
-                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path
-        out.append(
-            RunEpisodes(
-                run=r,
-                experiment_id=info.info.experiment_id,
-                seeds=[first + m.step for m in history],
-                scores=[float(m.value) for m in history],
-                videos=videos,
-            )  # fmt: skip
-        )
-    return out
+from panoptes.report.bootstrap import Interval, bootstrap_ci, paired_difference_runs
+from panoptes.report.render import BASELINE, REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, bar_chart
+from panoptes.report.results import RunEpisodes, latest, read_episodes, read_runs
 
 
 def _data_uri(path: Path, mime: str) -> str:
@@ -79,7 +41,7 @@ def _cell(eps: list[RunEpisodes], base: list[RunEpisodes] | None, ui: str | None
     iv = bootstrap_ci([e.scores or [e.run.score] for e in eps])
     parts = [_fmt(iv), f"<div class=n>{iv.n_runs} run(s), {iv.n_episodes} episodes</div>"]
     if base is not None:
-        diff = paired_difference(_by_seed(eps), _by_seed(base))
+        diff = paired_difference_runs([e.by_seed() for e in eps], [e.by_seed() for e in base])
         if diff is not None:
             sign = "+" if diff.mean >= 0 else ""
             parts.append(f"<div class=diff>Δ vs {BASELINE}: {sign}{100 * diff.mean:.1f} "
@@ -88,14 +50,6 @@ def _cell(eps: list[RunEpisodes], base: list[RunEpisodes] | None, ui: str | None
     links = " ".join(_run_link(ui, e, f"run {i + 1}") for i, e in enumerate(eps))
     parts.append(f"<div class=runs>{links}</div>")
     return "<td>" + "".join(parts) + "</td>"
-
-
-def _by_seed(eps: list[RunEpisodes]) -> dict[int, list[float]]:
-    out: dict[int, list[float]] = {}
-    for e in eps:
-        for s, v in zip(e.seeds, e.scores):
-            out.setdefault(s, []).append(v)
-    return out
 
 
 def _videos(variant: str, eps: list[RunEpisodes], uri: str, ui: str | None, tmp: Path) -> str:
@@ -145,7 +99,7 @@ def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "
     runs = read_runs(uri, experiment)
     if not runs:
         raise LookupError(f"no evaluation runs (tag panoptes.kind=eval) in experiment {experiment!r} at {uri}")
-    episodes = read_episodes(uri, runs)
+    episodes = read_episodes(uri, latest(runs))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     body = [f"<h1>Simulation results</h1><p>MLflow store <code>{html.escape(uri)}</code>, experiment "

@@ -1,15 +1,17 @@
 """``panoptes report``: a Markdown table of success per variant and scenario, and a bar chart in the
 style of the paper's figures (one group per scenario, one bar per variant, error bars = spread over
-seeds). The reference rows (scripted expert, do-nothing) come first and last."""
+seeds; the table gives 95 % bootstrap intervals and paired differences). The reference rows (scripted expert, do-nothing) come first and last."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from panoptes.report.results import Cell, EvalRun, read_runs, table
+from panoptes.report.bootstrap import bootstrap_ci, paired_difference_runs
+from panoptes.report.results import EvalRun, RunEpisodes, latest, read_episodes, read_runs, table
 
 REFERENCE_FIRST = ("expert",)
 REFERENCE_LAST = ("do-nothing",)
+BASELINE = "whole_body"  # the paper's method: every other row is compared with it
 SCENARIO_ORDER = ("nominal", "camera-dropout", "camera-latency", "unseen-colours", "unseen-objects", "robot-appearance")
 
 
@@ -20,28 +22,66 @@ def _order(names, first=(), last=(), known=()) -> list[str]:
     return head + [n for n in names if n not in head and n not in tail] + tail
 
 
-def markdown(runs: list[EvalRun]) -> str:
-    cells = table(runs)
+def markdown(episodes: list[RunEpisodes]) -> str:
+    """Per task: the score table (mean, 95 % two-level bootstrap interval, n = runs x episodes), the
+    paired differences from whole_body, and each variant's training compute."""
     lines = []
-    for task in sorted({r.task for r in runs}):
-        variants = _order([r.variant for r in runs if r.task == task], REFERENCE_FIRST, REFERENCE_LAST)
-        scenarios = _order([r.scenario for r in runs if r.task == task], known=SCENARIO_ORDER)
-        lines += [f"### {task}", "", "Score (the paper's metric, %): mean ± standard deviation over runs (n): one evaluation run per "
-                  "training seed; the reference rows pool their runs.", ""]
-        lines.append("| variant | " + " | ".join(scenarios) + " |")
-        lines.append("|---|" + "---|" * len(scenarios))
+    for task in sorted({e.run.task for e in episodes}):
+        eps = [e for e in episodes if e.run.task == task]
+        variants = _order([e.run.variant for e in eps], REFERENCE_FIRST, REFERENCE_LAST)
+        scenarios = _order([e.run.scenario for e in eps], known=SCENARIO_ORDER)
+
+        lines += [f"### {task}", "", "Score (the paper's metric, %): mean of the runs' mean episode scores, 95 % bootstrap "
+                  "interval in brackets (training seeds resampled, then episodes within each); n = runs × episodes "
+                  "per run. The reference rows pool their runs.", ""]  # fmt: skip
+        lines += ["| variant | " + " | ".join(scenarios) + " | training: steps, minutes (per run) |",
+                  "|---|" + "---|" * (len(scenarios) + 1)]  # fmt: skip
         for v in variants:
-            row = [_fmt(cells.get((task, v, s))) for s in scenarios]
             label = f"{v} (upper bound)" if v in REFERENCE_FIRST else f"{v} (lower bound)" if v in REFERENCE_LAST else v
-            lines.append(f"| {label} | " + " | ".join(row) + " |")
+            row = [_fmt(_cell(eps, v, s)) for s in scenarios]
+            lines.append(f"| {label} | " + " | ".join(row) + f" | {_compute([e for e in eps if e.run.variant == v])} |")
+        others = [v for v in variants if v not in (BASELINE, *REFERENCE_FIRST, *REFERENCE_LAST)]
+        if any(_cell(eps, BASELINE, s) for s in scenarios) and others:
+            lines += ["", f"Paired difference from {BASELINE} (percentage points; the same evaluation seeds, 95 % "
+                      "bootstrap interval: episode seeds drawn once for both, training seeds of each side apart):", "",
+                      f"| variant − {BASELINE} | " + " | ".join(scenarios) + " |", "|---|" + "---|" * len(scenarios)]  # fmt: skip
+            for v in others:
+                lines.append(
+                    f"| {v} | "
+                    + " | ".join(_fmt_diff(_cell(eps, v, s), _cell(eps, BASELINE, s)) for s in scenarios)
+                    + " |"
+                )
         lines.append("")
     return "\n".join(lines)
 
 
-def _fmt(c: Cell | None) -> str:
-    if c is None:
+def _cell(eps: list[RunEpisodes], variant: str, scenario: str) -> list[RunEpisodes]:
+    return [e for e in eps if e.run.variant == variant and e.run.scenario == scenario]
+
+
+def _fmt(eps: list[RunEpisodes]) -> str:
+    if not eps:
         return "–"
-    return f"{100 * c.mean:.1f} ± {100 * c.std:.1f} (n={c.n})"
+    iv = bootstrap_ci([e.scores or [e.run.score] for e in eps])
+    per_run = {len(e.scores) for e in eps}
+    n = f"{iv.n_runs}×{per_run.pop()}" if len(per_run) == 1 else f"{iv.n_runs} runs, {iv.n_episodes} episodes"
+    return f"{100 * iv.mean:.1f} [{100 * iv.low:.1f}, {100 * iv.high:.1f}] (n={n})"
+
+
+def _fmt_diff(eps: list[RunEpisodes], base: list[RunEpisodes]) -> str:
+    d = paired_difference_runs([e.by_seed() for e in eps], [e.by_seed() for e in base]) if eps and base else None
+    if d is None:
+        return "–"
+    return f"{100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] ({d.n_runs} vs {len(base)} runs, {d.n_episodes} seeds)"
+
+
+def _compute(runs: list[RunEpisodes]) -> str:
+    steps = sorted({r.train_steps for r in runs if r.train_steps is not None})
+    minutes = [r.train_minutes for r in runs if r.train_minutes is not None]
+    if not steps:
+        return "–"
+    s = f"{steps[0]}" if len(steps) == 1 else f"{steps[0]}–{steps[-1]}"
+    return f"{s} steps, {min(minutes):.1f}–{max(minutes):.1f} min" if minutes else f"{s} steps"
 
 
 def bar_chart(runs: list[EvalRun], path: Path, task: str) -> Path:
@@ -97,7 +137,7 @@ def write_report(uri: str, experiment: str, out_dir: str | Path) -> dict[str, Pa
     for task in sorted({r.task for r in runs}):
         png = bar_chart(runs, out / f"{task}.png", task)
         written[task] = png
-    text.append(markdown(runs))
+    text.append(markdown(read_episodes(uri, latest(runs))))
     for task in sorted({r.task for r in runs}):
         text.append(f"![{task}]({task}.png)\n")
     md.write_text("\n".join(text))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,7 @@ class EvalRun:
     score: float  # the run's mean episode score (the paper's metric)
     seed: str  # the evaluation seed
     train_seed: str | None = None  # tag panoptes.train_seed (ablation runs): which training run was evaluated
+    train_run: str | None = None  # tag panoptes.train_run: the MLflow training run (its steps and minutes)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,6 +66,7 @@ def read_runs(uri: str, experiment: str) -> list[EvalRun]:
                     score=float(r.data.metrics["score_mean"]),
                     seed=r.data.params.get("seed", "?"),
                     train_seed=t.get("panoptes.train_seed"),
+                    train_run=t.get("panoptes.train_run"),
                 )  # fmt: skip
             )
         page = batch.token
@@ -73,17 +75,70 @@ def read_runs(uri: str, experiment: str) -> list[EvalRun]:
     return runs
 
 
-def table(runs: list[EvalRun]) -> dict[tuple[str, str, str], Cell]:
-    """(task, variant, scenario) -> mean and spread of the run scores (over seeds). Runs come newest
-    first (MLflow's order); an ablation rerun of the same training seed replaces the older evaluation
-    instead of counting twice. Runs without a training seed (reference rows, ``panoptes sim eval``) pool."""
-    groups: dict[tuple[str, str, str], list[float]] = {}
-    seen: set[tuple[str, str, str, str]] = set()
+def latest(runs: list[EvalRun]) -> list[EvalRun]:
+    """Runs come newest first (MLflow's order); an ablation rerun of the same training seed replaces
+    the older evaluation instead of counting twice. Runs without a training seed (reference rows,
+    ``panoptes sim eval``) all count."""
+    kept, seen = [], set()
     for r in runs:
         if r.train_seed is not None:
             key = (r.task, r.variant, r.scenario, r.train_seed)
             if key in seen:
                 continue
             seen.add(key)
+        kept.append(r)
+    return kept
+
+
+def table(runs: list[EvalRun]) -> dict[tuple[str, str, str], Cell]:
+    """(task, variant, scenario) -> mean and spread of the run scores (over seeds), after ``latest``."""
+    groups: dict[tuple[str, str, str], list[float]] = {}
+    for r in latest(runs):
         groups.setdefault((r.task, r.variant, r.scenario), []).append(r.score)
     return {k: Cell(mean=float(np.mean(v)), std=float(np.std(v)), n=len(v)) for k, v in groups.items()}
+
+
+@dataclass(kw_only=True)
+class RunEpisodes:
+    run: EvalRun
+    experiment_id: str
+    seeds: list[int]  # episode seeds, in episode order
+    scores: list[float]
+    videos: dict[int, str] = field(default_factory=dict)  # episode index -> artifact path
+    train_steps: int | None = None  # the evaluated training run's metrics train/steps and train/minutes
+    train_minutes: float | None = None
+
+    def by_seed(self) -> dict[int, float]:
+        return dict(zip(self.seeds, self.scores))
+
+
+def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
+    """Each run's episode scores (metric ``episode_score`` by step), episode seeds and logged videos."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    out = []
+    for r in runs:
+        info = client.get_run(r.run_id)
+        history = sorted(client.get_metric_history(r.run_id, "episode_score"), key=lambda m: m.step)
+        first = int(info.data.params.get("seed", 0))
+        videos = {}
+        for a in client.list_artifacts(r.run_id):
+            if a.path.endswith(".mp4") and a.path.startswith("episode"):
+                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path
+        compute = {}
+        if r.train_run:
+            m = client.get_run(r.train_run).data.metrics
+            compute = {"train_steps": int(m["train/steps"]) if "train/steps" in m else None,
+                       "train_minutes": m.get("train/minutes")}  # fmt: skip
+        out.append(
+            RunEpisodes(
+                run=r,
+                experiment_id=info.info.experiment_id,
+                seeds=[first + m.step for m in history],
+                scores=[float(m.value) for m in history],
+                videos=videos,
+                **compute,
+            )  # fmt: skip
+        )
+    return out
