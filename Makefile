@@ -14,7 +14,6 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
 TASK  ?= sweep
-SEEDS ?= 0
 
 .PHONY: help
 help: ## Show this help
@@ -34,7 +33,7 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt hardware_drivers/setup.cfg
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIPC) --upgrade pip
 	$(PIPC) torch==2.14.1 torchvision==0.29.1
-	$(PIPC) -e '.[sim,dev,interop]'
+	$(PIPC) -e '.[sim,dev,interop,matrix]'
 	$(PIPC) -e hardware_drivers
 	touch $@
 
@@ -69,9 +68,11 @@ demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, eva
 	$(PY) -m panoptes.demo
 
 .PHONY: ablations
-ablations: $(STAMP) ## Train + evaluate the paper's variants: make ablations TASK=sweep SEEDS="0 1"
-	$(PY) -m panoptes.ablations --task $(TASK) --seeds $(SEEDS) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) $(if $(MINUTES),--minutes $(MINUTES))
-	$(PANOPTES) report
+ablations: $(STAMP) ## The paper's variants x 3 seeds, trained + evaluated (Ray; RAY_ADDRESS= a cluster), then the report
+	$(PY) -m panoptes.ablations --task $(TASK) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) \
+	  $(if $(STEPS),--steps $(STEPS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(ENGINE),--engine $(ENGINE)) \
+	  $(if $(PARALLEL),--parallel $(PARALLEL)) $(if $(MLFLOW_URI),--mlflow-uri $(MLFLOW_URI)) $(ABLATION_ARGS)
+	$(PANOPTES) report $(if $(MLFLOW_URI),--mlflow-uri $(MLFLOW_URI)) --html outputs/report/report.html
 
 .PHONY: interop-check
 LEROBOT_VENV ?= .venv-lerobot
