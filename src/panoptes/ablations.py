@@ -226,6 +226,11 @@ def _add_segment(run_dir: Path, seconds: float) -> float:
     return sum(segments)
 
 
+def _said(record: dict[str, Any]) -> str:
+    train = f"{record['status']}, {record['steps']} steps, {record['minutes']:.1f} min; " if "status" in record else ""
+    return train + ", ".join(f"{e['scenario']} {e['score_mean']:.3f}" for e in record["evals"])
+
+
 def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> int | None:
     """Collect the demonstrations once, in this process, before any cell: every cell trains on them."""
     from panoptes.sim.collect import CollectConfig, collect
@@ -260,13 +265,14 @@ def main(argv: list[str] | None = None) -> int:
                          gpus=args.cell_gpus)  # fmt: skip
     print(f"{len(cells)} cells on {engine.describe()}; training rule: {cells[-1].compute_rule}")
     t0, records = time.perf_counter(), []
-    for record in engine.run(run_cell, cells):
-        records.append(record)
-        train = (
-            f"{record['status']}, {record['steps']} steps, {record['minutes']:.1f} min; " if "status" in record else ""
-        )
-        scores = ", ".join(f"{e['scenario']} {e['score_mean']:.3f}" for e in record["evals"])
-        print(f"cell {record['cell']}: {train}{scores}", flush=True)
+    try:
+        for record in engine.run(run_cell, cells):
+            records.append(record)
+            print(f"cell {record['cell']}: {_said(record)}", flush=True)
+    except KeyboardInterrupt:  # the Ray engine's driver; the local engine's cells raise signals.Interrupted
+        print(f"stopped by SIGINT: {len(records)} of {len(cells)} cells finished and are kept, a cell in training "
+              "kept its last resume point; run the same command again to continue", file=sys.stderr)  # fmt: skip
+        return 130
     counts = {s: sum(r.get("status") == s for r in records) for s in ("skipped (finished)", "resumed", "trained")}
     print(
         f"\n{len(records)} cells in {(time.perf_counter() - t0) / 60:.1f} min: "

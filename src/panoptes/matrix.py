@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any, Protocol
 
 # Environment the cells need on whichever node runs them (rendering without a display).
+STOP_GRACE_S = 120  # how long a stopped matrix waits for its cells in flight to save (a paper-size step: seconds)
 CELL_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "PYTHONPATH", "OMP_WAIT_POLICY", "KMP_BLOCKTIME")
 
 
@@ -76,8 +77,11 @@ class RayEngine:
                     done, pending = ray.wait(pending, num_returns=1)
                     yield ray.get(done[0])
             except BaseException:
-                for ref in pending:  # stop the cells in flight; what they saved on disk resumes next time
+                # Stop the cells in flight: Ray interrupts each one's main thread, the training loop stops
+                # after the step in flight and saves its resume point. Give them the time to do it.
+                for ref in pending:
                     ray.cancel(ref)
+                ray.wait(pending, num_returns=len(pending), timeout=STOP_GRACE_S)
                 raise
         finally:
             ray.shutdown()
