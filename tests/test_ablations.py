@@ -82,3 +82,16 @@ def test_the_default_protocol():
     assert {c.sim_task for c in cells} == {"sweep"} and {c.eval_seed for c in cells} == {100_000}
     assert all(f"train.max_steps={ablations.DEFAULT_STEPS}" in c.overrides for c in trained)
     assert all(c.mlflow_uri.startswith("sqlite:////") for c in cells)  # absolute: a worker may run elsewhere
+
+
+def test_a_stopped_collection_continues_with_the_next_seeds(tmp_path, capsys):
+    from panoptes.data.writer import read_manifest
+
+    data = tmp_path / "data"
+    argv = ["--episodes", "1", "--size", "32", "--episode-seconds", "1.0", "--workers", "1"]
+    assert ablations.collect_if_missing(ablations.parse_args(argv), "sweep-easy", data) is None
+    argv[1] = "2"  # as if the first run had been stopped after one of two episodes
+    assert ablations.collect_if_missing(ablations.parse_args(argv), "sweep-easy", data) is None
+    assert "collecting 1 sweep-easy demonstrations into" in capsys.readouterr().out.splitlines()[-1]
+    assert [e["info"]["seed"] for e in read_manifest(data)["episodes"]] == [0, 1]
+    assert ablations.collect_if_missing(ablations.parse_args(argv), "sweep-easy", data) is None  # nothing to do

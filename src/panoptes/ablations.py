@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -39,7 +40,7 @@ from typing import Any
 
 from panoptes.demo import DEMO_ACTION_NOISE, evaluate_or_reuse, train_or_reuse
 from panoptes.errors import ConfigError
-from panoptes.signals import exit_code, signal_name
+from panoptes.signals import exit_code, handle_signals, signal_name
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 # Under the cpu profile, a variant that trains its encoder on raw frames (no feature cache) gets a
@@ -232,20 +233,27 @@ def _said(record: dict[str, Any]) -> str:
 
 
 def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> int | None:
-    """Collect the demonstrations once, in this process, before any cell: every cell trains on them."""
+    """Collect the demonstrations (or the rest of them, after a stop) in this process, before any cell:
+    every cell trains on them. -> an exit code when stopped, else None."""
+    from panoptes.data.writer import read_manifest
     from panoptes.sim.collect import CollectConfig, collect
 
-    if (data / "manifest.json").exists():
+    episodes = read_manifest(data)["episodes"] if (data / "manifest.json").exists() else []
+    have = len(episodes)
+    if have >= args.episodes:
         return None
-    print(f"collecting {args.episodes} {sim_task} demonstrations into {data}")
+    # seeds go on after the highest one kept (two workers may have committed out of order)
+    first = 1 + max((int(e.get("info", {}).get("seed", -1)) for e in episodes), default=-1)
+    print(f"collecting {args.episodes - have} {sim_task} demonstrations into {data} ({have} there already)")
     task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
     summary = collect(
-        CollectConfig(task=sim_task, episodes=args.episodes, out=str(data), width=args.size, height=args.size,
-                      workers=args.workers, task_overrides=task_overrides, action_noise=args.action_noise)
+        CollectConfig(task=sim_task, episodes=args.episodes - have, out=str(data), seed=first, width=args.size,
+                      height=args.size, workers=args.workers, task_overrides=task_overrides,
+                      action_noise=args.action_noise)
     )  # fmt: skip
     if summary.interrupted:
         print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
-              f"episode(s) are kept in {data}; delete the folder or collect the rest into it", file=sys.stderr)  # fmt: skip
+              f"episode(s) are kept in {data}; run the same command again to collect the rest", file=sys.stderr)  # fmt: skip
         return exit_code(summary.signum)
     return None
 
@@ -266,13 +274,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(cells)} cells on {engine.describe()}; training rule: {cells[-1].compute_rule}")
     t0, records = time.perf_counter(), []
     try:
-        for record in engine.run(run_cell, cells):
-            records.append(record)
-            print(f"cell {record['cell']}: {_said(record)}", flush=True)
-    except KeyboardInterrupt:  # the Ray engine's driver; the local engine's cells raise signals.Interrupted
-        print(f"stopped by SIGINT: {len(records)} of {len(cells)} cells finished and are kept, a cell in training "
-              "kept its last resume point; run the same command again to continue", file=sys.stderr)  # fmt: skip
-        return 130
+        with handle_signals():  # SIGINT and SIGTERM alike stop the matrix with what was kept
+            for record in engine.run(run_cell, cells):
+                records.append(record)
+                print(f"cell {record['cell']}: {_said(record)}", flush=True)
+    except KeyboardInterrupt as e:  # signals.Interrupted is one; a cell stopped mid-fit names what it kept
+        signum = getattr(e, "signum", signal.SIGINT)
+        kept = "".join(f"\n  kept: {k}" for k in getattr(e, "kept", []))
+        print(f"stopped by {signal_name(signum)}: {len(records)} of {len(cells)} cells finished before and are kept, "
+              f"a cell in training kept its last resume point{kept}\nrun the same command again to continue",
+              file=sys.stderr)  # fmt: skip
+        return exit_code(signum)
     counts = {s: sum(r.get("status") == s for r in records) for s in ("skipped (finished)", "resumed", "trained")}
     print(
         f"\n{len(records)} cells in {(time.perf_counter() - t0) / 60:.1f} min: "
