@@ -121,7 +121,7 @@ def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "
                     cells.append(_cell(mine, base if base and v != BASELINE else None, ui))
                 rows.append(f"<tr><th>{html.escape(v)}</th>{''.join(cells)}</tr>")
             body.append(f'<table class=results data-task="{html.escape(task)}">{"".join(rows)}</table>')
-            png = bar_chart(runs, Path(tmp) / f"{task}.png", task)
+            png = bar_chart(runs, Path(tmp) / f"{task}.png", task, eps)
             body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{_data_uri(png, "image/png")}">')
             body.append("<h3>Best and worst episode of each variant</h3>")
             for v in variants:

@@ -1,6 +1,7 @@
-"""``panoptes report``: a Markdown table of success per variant and scenario, and a bar chart in the
-style of the paper's figures (one group per scenario, one bar per variant, error bars = spread over
-seeds; the table gives 95 % bootstrap intervals and paired differences). The reference rows (scripted expert, do-nothing) come first and last."""
+"""``panoptes report``: Markdown tables of success per variant and scenario (95 % bootstrap intervals,
+n, paired differences from whole_body, training compute) and a bar chart in the style of the paper's
+figures (one group per scenario, one bar per variant, error bars = the 95 % interval). The reference
+rows (scripted expert, do-nothing) come first and last."""
 
 from __future__ import annotations
 
@@ -84,7 +85,8 @@ def _compute(runs: list[RunEpisodes]) -> str:
     return f"{s} steps, {min(minutes):.1f}–{max(minutes):.1f} min" if minutes else f"{s} steps"
 
 
-def bar_chart(runs: list[EvalRun], path: Path, task: str) -> Path:
+def bar_chart(runs: list[EvalRun], path: Path, task: str, episodes: list[RunEpisodes] | None = None) -> Path:
+    """Error bars: the 95 % bootstrap interval when ``episodes`` are given, else the spread over runs."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,11 +101,19 @@ def bar_chart(runs: list[EvalRun], path: Path, task: str) -> Path:
     colours = plt.get_cmap("tab10")
     for i, v in enumerate(variants):
         means = [100 * cells[(task, v, s)].mean if (task, v, s) in cells else np.nan for s in scenarios]
-        stds = [100 * cells[(task, v, s)].std if (task, v, s) in cells else 0 for s in scenarios]
+        if episodes is None:
+            err = [100 * cells[(task, v, s)].std if (task, v, s) in cells else 0 for s in scenarios]
+        else:
+            err = np.zeros((2, len(scenarios)))  # (below, above) the mean
+            for k, s in enumerate(scenarios):
+                mine = [e for e in episodes if (e.run.task, e.run.variant, e.run.scenario) == (task, v, s)]
+                if mine:
+                    iv = bootstrap_ci([e.scores or [e.run.score] for e in mine])
+                    err[:, k] = 100 * (iv.mean - iv.low), 100 * (iv.high - iv.mean)
         x = np.arange(len(scenarios)) + (i - (len(variants) - 1) / 2) * width
         colour = "0.35" if v in REFERENCE_FIRST else "0.75" if v in REFERENCE_LAST else colours(i % 10)
         hatch = "//" if v in REFERENCE_FIRST + REFERENCE_LAST else None
-        bars = ax.bar(x, means, width * 0.92, yerr=stds, capsize=2, label=v, color=colour, hatch=hatch,
+        bars = ax.bar(x, means, width * 0.92, yerr=err, capsize=2, label=v, color=colour, hatch=hatch,
                       edgecolor="white", linewidth=0.5, error_kw={"elinewidth": 0.8})  # fmt: skip
         for b, m in zip(bars, means):
             if np.isfinite(m):
@@ -134,10 +144,11 @@ def write_report(uri: str, experiment: str, out_dir: str | Path) -> dict[str, Pa
     md = out / "report.md"
     written = {"markdown": md}
     text = ["# Simulation results", ""]
+    episodes = read_episodes(uri, latest(runs))
     for task in sorted({r.task for r in runs}):
-        png = bar_chart(runs, out / f"{task}.png", task)
+        png = bar_chart(runs, out / f"{task}.png", task, episodes)
         written[task] = png
-    text.append(markdown(read_episodes(uri, latest(runs))))
+    text.append(markdown(episodes))
     for task in sorted({r.task for r in runs}):
         text.append(f"![{task}]({task}.png)\n")
     md.write_text("\n".join(text))
