@@ -168,6 +168,8 @@ def write_page(uri: str, out: Path) -> Path:
             f"chromium:     {seen['videos_ok']} of {seen['videos']} videos decodable; screenshot {seen['screenshot']}"
         )
     return page.resolve()
+
+
 def train_or_reuse(cfg, **kwargs):
     """``train(cfg)``, unless a run of exactly this config finished (reused) or stopped half-way
     (resumed); says which."""
