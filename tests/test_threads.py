@@ -69,6 +69,27 @@ def test_explicit_threads_win_and_later_calls_keep_them():
             threads.configure(saved.threads)
 
 
+def test_a_free_core_choice_is_measured_again_except_inside_hold(monkeypatch):
+    import torch
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    old, saved = torch.get_num_threads(), threads.current()
+    free = iter([(2, 0.9), (2, 2.0), (2, 0.9)])  # busy, then quiet, then busy again
+    monkeypatch.setattr(threads, "free_cores", lambda *a, **k: next(free))
+    try:
+        threads.reset()
+        assert threads.configure(why="collection").threads == 1  # another job held a core
+        assert threads.configure(why="training").threads == 2  # it ended: the next stage sees it
+        with threads.hold():  # training's fit: a nested evaluation keeps the trainer's threads
+            assert threads.configure(why="evaluation").threads == 2
+        assert threads.configure(why="evaluation").threads == 1
+    finally:
+        threads.reset()
+        torch.set_num_threads(old)
+        if saved is not None:
+            threads.configure(saved.threads)
+
+
 def test_omp_num_threads_wins_over_the_free_cores():
     code = "import panoptes.threads as t, torch; c = t.configure(); print(c.reason, c.threads, torch.get_num_threads())"
     assert python(code, OMP_NUM_THREADS="1") == "OMP_NUM_THREADS 1 1"

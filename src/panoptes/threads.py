@@ -13,9 +13,12 @@ up. So:
   before torch is in time, and child processes inherit the environment.
 - ``configure(n)`` sets torch's thread count: ``n`` when given (``--threads``), else
   ``OMP_NUM_THREADS`` when set (torch already honours it; we leave it), else the free cores:
-  ``free_cores()``. The first call in a process decides; later calls without ``n`` keep it, so a
+  ``free_cores()``. An explicit choice (``n`` or ``OMP_NUM_THREADS``) stays for the process, so a
   command-line ``--threads`` wins over the library's own call sites (training, the feature-cache
-  build, collection, evaluation).
+  build, collection, evaluation). A choice from the free cores is measured again at each call site,
+  so a long pipeline (``make demo``) whose first stage ran beside another job does not keep one
+  thread after that job ended; inside ``hold()`` (training holds it for its fit, so the closed-loop
+  evaluation between epochs cannot change the trainer's threads) the current choice stays.
 
 ``free_cores()`` counts the CPUs this process may run on (``sched_getaffinity``, capped by a cgroup
 CPU quota) and subtracts what other processes used over a short sample of ``/proc/stat`` (per-CPU
@@ -26,10 +29,12 @@ at least ``FREE_FRACTION`` of it is idle in total; at least one thread is always
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
@@ -48,6 +53,18 @@ class ThreadChoice:
 
 
 _choice: ThreadChoice | None = None
+_held = 0  # > 0 inside hold(): the current choice stays
+
+
+@contextlib.contextmanager
+def hold() -> Iterator[None]:
+    """Keep the current thread choice inside the block (nested ``configure`` calls return it)."""
+    global _held
+    _held += 1
+    try:
+        yield
+    finally:
+        _held -= 1
 
 
 def quiet_openmp() -> None:
@@ -126,7 +143,7 @@ def configure(n: int | None = None, *, why: str = "") -> ThreadChoice:
             raise ValueError(f"--threads must be >= 1, got {n}")
         _choice = ThreadChoice(n, "explicit", len(usable_cpus()), float("nan"))
         torch.set_num_threads(n)
-    elif _choice is not None:
+    elif _choice is not None and (_choice.reason != "free cores" or _held):
         return _choice
     elif os.environ.get("OMP_NUM_THREADS"):
         _choice = ThreadChoice(torch.get_num_threads(), "OMP_NUM_THREADS", len(usable_cpus()), float("nan"))

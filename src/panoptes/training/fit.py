@@ -198,7 +198,8 @@ def train(
     t0 = time.perf_counter()
     try:
         with signals.deferred():
-            trainer.fit(system, datamodule=datamodule, ckpt_path=resume_from)
+            with threads.hold():  # the closed-loop evaluation between epochs keeps the trainer's threads
+                trainer.fit(system, datamodule=datamodule, ckpt_path=resume_from)
     except BaseException as e:
         stop = signals.pending() or getattr(e, "signum", None)
         if logger:
