@@ -25,6 +25,7 @@ from panoptes.encoders.base import (
     load_strict,
     read_state_dict,
 )
+from panoptes.errors import MissingFileError
 
 
 def _release_vit(cfg: EncoderConfig, *, width: int, depth: int, heads: int) -> VisionEncoder:
@@ -34,7 +35,7 @@ def _release_vit(cfg: EncoderConfig, *, width: int, depth: int, heads: int) -> V
         input_size=224, mean=IMAGENET_MEAN, std=IMAGENET_STD, colour_order="BGR", feature_dim=width
     ).with_input_size(cfg.input_size)
     if cfg.weights is None:
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"encoder {cfg.name!r} has no weights of its own: they come with the release checkpoint. Import it "
             "with `panoptes checkpoint import robopanoptes sweep.ckpt --out sweep-panoptes.ckpt`, or set "
             "encoder.weights to a file holding the ViT's state dict (encoder.weights=random for tests)"

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from panoptes.data.writer import MANIFEST, read_manifest
+from panoptes.errors import MissingFileError
 
 
 def dataset_kind(root: str | os.PathLike) -> str:
@@ -18,7 +19,7 @@ def dataset_kind(root: str | os.PathLike) -> str:
     if (root / "meta" / "info.json").exists():
         return "lerobot"
     if not root.exists():
-        raise FileNotFoundError(f"{root} does not exist")
+        raise MissingFileError(f"{root} does not exist")
     raise ValueError(
         f"{root} is neither a panoptes dataset (no {MANIFEST}) nor a LeRobotDataset v3 (no meta/info.json); "
         "import outside data first: panoptes data import --help"

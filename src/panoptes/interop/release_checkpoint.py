@@ -31,6 +31,7 @@ from typing import Any
 import torch
 
 from panoptes.config import ExperimentConfig
+from panoptes.errors import MissingFileError
 from panoptes.robot.description import RobotDescription
 
 
@@ -135,7 +136,7 @@ class ReleaseCheckpoint:
 def read_release_checkpoint(path: str | os.PathLike) -> ReleaseCheckpoint:
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise MissingFileError(f"checkpoint {path} does not exist")
     try:
         payload = torch.load(path, map_location="cpu", pickle_module=_restricted_pickle_module(), weights_only=False)
     except pickle.UnpicklingError as e:

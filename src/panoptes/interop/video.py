@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from panoptes.errors import MissingFileError
 from panoptes.interop.codecs import import_av
 
 CODECS = {"h264": ("libx264", 18), "av1": ("libsvtav1", 30)}  # name -> (encoder, default crf)
@@ -79,7 +80,7 @@ class VideoReader:
         av = import_av("reading videos")
         self.path = Path(path)
         if not self.path.exists():
-            raise FileNotFoundError(f"video {self.path} does not exist")
+            raise MissingFileError(f"video {self.path} does not exist")
         self._container = av.open(str(self.path))
         self._stream = self._container.streams.video[0]
         self._frames = None

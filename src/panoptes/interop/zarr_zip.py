@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from panoptes.errors import MissingFileError
 from panoptes.interop.codecs import MissingExtraError, import_imagecodecs
 
 _CODECS = ("blosc", "zstd", "imagecodecs_jpegxl")
@@ -46,7 +47,7 @@ class ZarrZip:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         if not self.path.exists():
-            raise FileNotFoundError(f"{self.path} does not exist")
+            raise MissingFileError(f"{self.path} does not exist")
         try:
             self._zip = zipfile.ZipFile(self.path)
         except zipfile.BadZipFile as e:

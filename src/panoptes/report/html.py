@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from panoptes.errors import MissingFileError
 from panoptes.report.bootstrap import Interval, bootstrap_ci, paired_difference_runs
 from panoptes.report.render import BASELINE, REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, bar_chart
 from panoptes.report.results import RunEpisodes, latest, read_episodes, read_runs
@@ -143,7 +144,7 @@ def browser_check(page: str | Path, screenshot: str | Path, chromium: str = "chr
 
     exe = shutil.which(chromium)
     if exe is None:
-        raise FileNotFoundError(f"{chromium!r} is not installed: run `make browser-deps` (Debian's chromium package)")
+        raise MissingFileError(f"{chromium!r} is not installed: run `make browser-deps` (Debian's chromium package)")
     url = Path(page).resolve().as_uri()
     common = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=8000"]
     subprocess.run([*common, f"--screenshot={Path(screenshot).resolve()}", "--window-size=1400,1800", url],

@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from panoptes.catalogue import robots
+from panoptes.errors import MissingFileError
 from panoptes.robot.description import Camera, Joint, LinkGeometry, RobotDescription
 
 LAYOUTS = Path(__file__).resolve().parent / "layouts"
@@ -83,7 +84,7 @@ def load_description(path: str | Path) -> RobotDescription:
     """A ``RobotDescription`` from a layout file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"robot layout {path} does not exist; give a layout file (.yaml) or a registered robot name "
             f"({', '.join(robots.names())})"
         )
