@@ -28,7 +28,7 @@ from panoptes.observations import PoseSource, get_variant
 from panoptes.policy.augment import colour_jitter
 from panoptes.policy.blink import black_out_features, black_out_images, blink_mask
 from panoptes.policy.normalizer import MinMaxNormalizer
-from panoptes.policy.schedulers import build_noise_scheduler
+from panoptes.policy.schedulers import build_noise_scheduler, denoise_from_noise
 from panoptes.policy.tokens import DiffusionStepToken, ObservationTokens
 from panoptes.policy.transformer import DiffusionTransformer, init_weights
 from panoptes.pose.encodings import build_pose_encoding
@@ -287,18 +287,11 @@ class WholeBodyPolicy(nn.Module):
             return self._sample_actions(memory, mask, num_inference_steps, generator, denoise)
 
     def _sample_actions(self, memory, mask, num_inference_steps, generator, denoise) -> torch.Tensor:
-        n_steps = self.inference_steps(num_inference_steps)
         denoise = self.denoise if denoise is None else denoise
-        B, device = memory.shape[0], memory.device
-        # A scheduler per call: set_timesteps mutates it, and inference may run beside training/validation.
-        scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
-        scheduler.set_timesteps(n_steps, device=device)
-        shape = (B, self.T_p, self.n_joints)
-        noise_device = generator.device if generator is not None else device  # draw where the generator lives
-        sample = torch.randn(shape, generator=generator, device=noise_device).to(device)
-        for t in scheduler.timesteps:
-            prediction = denoise(sample, t.expand(B), memory, mask).float()
-            sample = scheduler.step(prediction, t, sample, generator=generator).prev_sample
+        shape = (memory.shape[0], self.T_p, self.n_joints)
+        sample = denoise_from_noise(
+            self.noise_scheduler, self.inference_steps(num_inference_steps), shape, denoise, memory, mask, generator
+        )
         return self.normalizer.unnormalize("action", sample)
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:

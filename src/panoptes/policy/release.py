@@ -45,7 +45,7 @@ from torch import nn
 
 from panoptes.config import ExperimentConfig
 from panoptes.encoders.base import VisionEncoder, build_encoder
-from panoptes.policy.schedulers import build_noise_scheduler
+from panoptes.policy.schedulers import build_noise_scheduler, denoise_from_noise
 from panoptes.policy.tokens import SinusoidalEmbedding
 from panoptes.policy.transformer import DiffusionTransformer
 from panoptes.robot.description import RobotDescription
@@ -254,16 +254,11 @@ class ReleasePolicy(nn.Module):
         denoise: Callable[..., torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """DDIM from N(0, I) (the release's 16 steps by default) -> (B, T_p, J) model radians."""
-        n_steps = self.inference_steps(num_inference_steps)
         denoise = self.denoise if denoise is None else denoise
-        B, device = memory.shape[0], memory.device
-        scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
-        scheduler.set_timesteps(n_steps, device=device)
-        noise_device = generator.device if generator is not None else device
-        sample = torch.randn((B, self.T_p, self.n_joints), generator=generator, device=noise_device).to(device)
-        for t in scheduler.timesteps:
-            prediction = denoise(sample, t.expand(B), memory, mask).float()
-            sample = scheduler.step(prediction, t, sample, generator=generator).prev_sample
+        shape = (memory.shape[0], self.T_p, self.n_joints)
+        sample = denoise_from_noise(
+            self.noise_scheduler, self.inference_steps(num_inference_steps), shape, denoise, memory, mask, generator
+        )
         return self.normalizer.unnormalize("action", sample) - SERVO_OFFSET
 
     @torch.no_grad()

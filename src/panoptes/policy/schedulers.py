@@ -41,3 +41,23 @@ def ddpm(cfg: DiffusionConfig) -> Any:
 
 def build_noise_scheduler(cfg: DiffusionConfig) -> Any:
     return noise_schedulers.get(cfg.scheduler.value)(cfg)
+
+
+def denoise_from_noise(
+    noise_scheduler: Any, n_steps: int, shape: tuple[int, ...], denoise, memory, mask, generator=None
+):
+    """The reverse-diffusion loop both policy architectures run: noise of ``shape`` drawn where
+    ``generator`` lives, then ``n_steps`` scheduler steps of ``denoise(sample, steps, memory, mask)``
+    (its output used as float32) -> the normalised sample. A scheduler per call: ``set_timesteps``
+    mutates it, and inference may run beside training/validation."""
+    import torch
+
+    B, device = shape[0], memory.device
+    scheduler = type(noise_scheduler).from_config(noise_scheduler.config)
+    scheduler.set_timesteps(n_steps, device=device)
+    noise_device = generator.device if generator is not None else device
+    sample = torch.randn(shape, generator=generator, device=noise_device).to(device)
+    for t in scheduler.timesteps:
+        prediction = denoise(sample, t.expand(B), memory, mask).float()
+        sample = scheduler.step(prediction, t, sample, generator=generator).prev_sample
+    return sample
