@@ -180,6 +180,29 @@ def test_reboot_and_resume_never_jumps_to_a_stale_goal(chain, robot, sysfs):
         assert arm.read_joints().position[4] == pytest.approx(0.3, abs=0.03)
 
 
+def test_approach_arrives_at_a_fast_moving_target_but_a_blocked_joint_still_times_out(chain, robot, sysfs):
+    """A follower trails a moving leader by a few control ticks, so the arrival check allows what the
+    target moved in those ticks (a fixed 0.03 rad failed whenever the leader moved fast or a loaded
+    machine stretched a tick: the CI failure of session 3). A joint held by a hand never arrives."""
+    clock = MonotonicClock()
+    t0 = time.monotonic()
+
+    def leader() -> np.ndarray:  # every joint swinging at up to 1.2 rad/s, never still together
+        t = time.monotonic() - t0
+        return 0.4 * np.sin(3.0 * t + np.arange(9))
+
+    with make_arm(chain.port, robot, sysfs, approach_velocity=4.0) as arm:
+        arm.enable_torque()
+        arm.approach(leader, clock, timeout_s=6.0)
+        lag = np.abs(arm.read_joints().position - leader())
+        assert lag.max() < 0.03 + 3 * 1.2 * 3 / 30 + 0.05  # near the leader: a few ticks of its motion
+        held = chain.servo(6)  # joint 6 jammed 0.9 rad out, beyond the leader's swing
+        held.position = 2048 + 600.0
+        held.drive = lambda servo: setattr(servo, "velocity", 0.0) or 0.0
+        with pytest.raises(TimeoutError, match="joint6 is still"):
+            arm.approach(leader, clock, timeout_s=1.5)
+
+
 def test_timeouts_and_crc_errors_are_retried_then_surface(chain, arm):
     chain.drop_replies(2, servo_id=1)  # two attempts time out at servo 1, the third succeeds
     arm.read_state()

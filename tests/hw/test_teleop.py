@@ -227,11 +227,6 @@ def test_a_crash_mid_episode_never_corrupts_earlier_episodes(robot, tmp_path):
     assert validate_dataset(root, robot).ok
 
 
-# Flaky on the default suite (1 of 3 full fresh-clone runs on a quiet 2-core machine, and 3 of 4 loaded
-# `tests/hw` runs): after the second `r` the follower's slow approach sometimes ends 0.03 rad short of the
-# moving leader's target and the session stays FAULTED. Kept as a slow test until the cause is found
-# (the closing note of session 3 lists it first); run it with `pytest -m slow tests/hw/test_teleop.py`.
-@pytest.mark.slow
 def test_r_while_hot_and_a_silent_servo_keep_the_session_faulted_then_resume(robot, sysfs, tmp_path, caplog):
     with Rig(robot, sysfs, tmp_path / "demos") as rig:
         session = rig.session()

@@ -7,6 +7,7 @@ off). Leaving the context manager, by return, Ctrl-C or any exception, turns the
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -155,6 +156,7 @@ class DynamixelArm:
             raise
 
     TORQUE_OFF_ROUNDS = 3
+    _LAG_TICKS = 3  # control ticks a follower trails a moving target by (see ``approach``)
 
     def disconnect(self) -> None:
         """Torque off on every servo, confirmed by reading Torque Enable back from each, then close
@@ -458,7 +460,14 @@ class DynamixelArm:
         timeout_s: float | None = None,
     ) -> None:
         """Move slowly from where the arm is to ``target`` (an array, or a callable for a moving
-        target such as the leader), at ``velocity`` rad/s (``approach_velocity`` by default)."""
+        target such as the leader), at ``velocity`` rad/s (``approach_velocity`` by default).
+
+        It has arrived once the rate-limited goal has caught the target and every joint is within
+        ``tolerance`` of it, plus, for a target that moves, what the target moved in the last
+        ``_LAG_TICKS`` control ticks: a follower tracking a moving leader is always that far behind
+        (one tick from reading the leader to the write, one or two for the servo's own response), so
+        a fixed tolerance alone fails whenever the leader moves fast or a loaded machine stretches a
+        tick. A blocked joint still times out: its gap grows without bound."""
         get = target if callable(target) else (lambda: target)
         v = velocity or self.config.approach_velocity
         period = 1.0 / self.config.control_hz
@@ -471,15 +480,17 @@ class DynamixelArm:
             timeout_s = float(np.max(np.abs(aim - goal))) / v + 3.0
         deadline = clock.now() + timeout_s
         t_next = clock.now()
+        moved: collections.deque[np.ndarray] = collections.deque(maxlen=self._LAG_TICKS)
         while True:
-            aim = self.clamp(get())
+            previous, aim = aim, self.clamp(get())
+            moved.append(np.abs(aim - previous))
             goal = goal + np.clip(aim - goal, -v * period, v * period)
             self.command_joints(goal)
             state = self.read_state()
             if state.faults:
                 raise ServoFaultError(state.faults)
             gap = np.abs(state.joint_state().position - aim)
-            if np.allclose(goal, aim) and gap.max() < tolerance:
+            if np.allclose(goal, aim) and (gap < tolerance + np.sum(moved, axis=0)).all():
                 return
             if clock.now() > deadline:
                 k = int(np.argmax(gap))
