@@ -6,8 +6,9 @@ encoder:
   input_size: 96
 data:
   feature_cache: true       # encode every frame once; train on cached features
-  feature_precision: bf16   # 1.9x faster cache build on an AMX CPU (628 vs 338 images/s), and the
-                            # precision the inference engine runs the encoder at there
+  feature_precision: auto   # bf16 on an AMX CPU: 1.9x faster cache build (628 vs 338 images/s), and the
+                            # precision the inference engine runs the encoder at there; fp32 elsewhere
+                            # (bf16 without AMX fell to 17 images/s on an AVX2 EPYC, panoptes/cpu.py)
   batch_size: 64
   num_workers: 0
 policy:

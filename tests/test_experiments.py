@@ -103,7 +103,9 @@ def test_fixed_choices_are_str_enums_checked_when_the_config_is_read():
     assert cfg.to_dict()["diffusion"]["prediction_type"] == "sample"  # plain values in saved configs
     with pytest.raises(ValueError, match=r"diffusion.prediction_type must be one of \['epsilon', 'sample', 'v_pr"):
         load_experiment(EXPERIMENTS / "base.yaml", ["diffusion.prediction_type=eps"])
-    with pytest.raises(ValueError, match=r"data.feature_precision must be one of \['fp32', 'bf16'\], got 'fp16'"):
+    with pytest.raises(
+        ValueError, match=r"data.feature_precision must be one of \['fp32', 'bf16', 'auto'\], got 'fp16'"
+    ):
         load_experiment(EXPERIMENTS / "base.yaml", ["data.feature_precision=fp16"])
     with pytest.raises(ValueError, match="diffusion.beta_schedule must be one of"):  # built directly, too
         DiffusionConfig(beta_schedule="cosine")

@@ -1,4 +1,4 @@
-"""Thread counts from the free cores, and OpenMP workers that sleep (``panoptes.threads``, issue 15).
+"""Thread counts from the free cores, changed with the load (``panoptes.threads``, issue 15).
 
 The OpenMP checks run in fresh interpreters: the wait policy is read when torch loads OpenMP."""
 
@@ -97,10 +97,12 @@ def test_omp_num_threads_wins_over_the_free_cores():
     assert reason == "free cores" and n == torch_n and 1 <= int(n) <= len(os.sched_getaffinity(0))
 
 
-def test_importing_panoptes_sets_a_passive_wait_policy_unless_the_user_chose():
-    code = "import os, panoptes; print(os.environ['OMP_WAIT_POLICY'], os.environ['KMP_BLOCKTIME'])"
-    assert python(code) == "PASSIVE 0"
-    assert python(code, OMP_WAIT_POLICY="ACTIVE", KMP_BLOCKTIME="200") == "ACTIVE 200"
+def test_importing_panoptes_leaves_the_openmp_wait_policy_to_the_user():
+    # session 3 defaulted it to PASSIVE: 30 % slower training on a quiet machine; the thread count
+    # follows the load instead (``govern``)
+    code = "import os, panoptes, torch; print(os.environ.get('OMP_WAIT_POLICY', '-'))"
+    assert python(code) == "-"
+    assert python(code, OMP_WAIT_POLICY="PASSIVE") == "PASSIVE"
 
 
 IDLE_CPU = """
@@ -116,18 +118,71 @@ print(f"{(time.process_time() - c0) / (time.perf_counter() - t0):.3f}")
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs for an OpenMP worker thread")
-def test_idle_openmp_workers_sleep():
-    passive = float(python(IDLE_CPU))
+def test_idle_openmp_workers_sleep_after_a_bounded_spin():
+    default = float(python(IDLE_CPU))  # GNU OpenMP's default: a few ms of spinning, then sleep
     active = float(python(IDLE_CPU, OMP_WAIT_POLICY="ACTIVE"))  # the contrast: the same check can fail
-    assert passive < 0.05, f"idle torch used {passive:.2f} of a core with the passive wait policy"
+    assert default < 0.05, f"idle torch used {default:.2f} of a core with the default wait policy"
     assert active > 0.2, f"ACTIVE spinning not seen ({active:.2f}): does torch still read OMP_WAIT_POLICY?"
 
 
-def test_busy_processes_run_for_the_block_only():
+def _spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
+def test_the_governor_drops_a_thread_when_another_process_takes_a_core_and_takes_it_back(monkeypatch):
+    """Real /proc/stat: a busy process arriving mid-stage moves a free-core choice of 2 threads to 1
+    at the next look; our own busy main thread does not count as another process; once the other
+    process ends, two looks in a row bring the second thread back."""
+    import torch
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    old, saved = torch.get_num_threads(), threads.current()
+    cpus = set(sorted(os.sched_getaffinity(0))[:2])
+    before = os.sched_getaffinity(0)
+    monkeypatch.setattr(threads, "usable_cpus", lambda: sorted(cpus))
+    monkeypatch.setattr(threads, "free_cores", lambda *a, **k: (2, 2.0))
+    try:
+        os.sched_setaffinity(0, cpus)
+        threads.reset()
+        assert threads.configure(why="training").threads == 2
+        gov = threads.Governor(every_s=0.0, changes=[])
+        gov.poll()  # the first look only marks
+        assert gov.poll() is None  # and a look over less than MIN_WINDOW_S waits
+        _spin(0.6)  # we use a core ourselves: that is not another process's load
+        assert gov.poll() is None and torch.get_num_threads() == 2
+        with busy_processes(1, settle_s=0.05) as pids:
+            os.sched_setaffinity(pids[0], cpus)
+            time.sleep(0.6)
+            assert gov.poll() == 1 and torch.get_num_threads() == 1, gov.changes
+            assert threads.current().threads == 1
+        time.sleep(0.4)
+        assert gov.poll() is None  # one quiet look is not enough
+        time.sleep(0.4)
+        assert gov.poll() == 2 and torch.get_num_threads() == 2, gov.changes
+        assert [(a, b) for a, b, _ in gov.changes] == [(2, 1), (1, 2)]
+        threads.reset()
+        threads.configure(1)  # an explicit choice is never moved
+        gov.poll(force=True)
+        with busy_processes(1, settle_s=0.3):
+            assert gov.poll(force=True) is None and torch.get_num_threads() == 1
+    finally:
+        os.sched_setaffinity(0, before)
+        threads.reset()
+        torch.set_num_threads(old)
+        if saved is not None:
+            threads.configure(saved.threads)
+
+
+def test_busy_processes_run_for_the_block_only_and_are_not_our_children():
     with busy_processes(2, settle_s=0.1) as pids:
         assert len(pids) == 2
         for pid in pids:
             os.kill(pid, 0)  # alive
+        assert not set(pids) & set(threads._children(os.getpid()))  # another job's load, not ours
     for pid in pids:
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+        assert (
+            not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z"
+        )

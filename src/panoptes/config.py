@@ -53,6 +53,7 @@ class LRSchedule(StrEnum):
 class FeaturePrecision(StrEnum):  # encoder precision while building the feature cache
     FP32 = "fp32"
     BF16 = "bf16"  # autocast
+    AUTO = "auto"  # bf16 on a CPU with AMX-BF16 (panoptes.cpu), fp32 elsewhere; the cache key holds the result
 
 
 E = typing.TypeVar("E", bound=Enum)

@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 # Environment the cells need on whichever node runs them (rendering without a display).
 STOP_GRACE_S = 120  # how long a stopped matrix waits for its cells in flight to save (a paper-size step: seconds)
-CELL_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "PYTHONPATH", "OMP_WAIT_POLICY", "KMP_BLOCKTIME")
+CELL_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "PYTHONPATH", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 
 
 class Engine(Protocol):

@@ -1,16 +1,14 @@
-"""How many threads torch uses, chosen from the cores that are actually free, and OpenMP workers
-that sleep instead of spinning.
+"""How many threads torch uses, chosen from the cores that are actually free, and changed while a
+long stage runs when another process takes a core or gives one back.
 
-Two facts measured on a 2-core machine with one core kept busy by another process (issue 15): two
-torch threads ran training 5x slower than on a quiet machine, one thread only 1.2x slower. OpenMP
-workers spin-wait between parallel regions, and a worker whose core is taken holds every barrier
-up. So:
+Facts measured on a 2-core machine with one core kept busy by another process (issue 15): two torch
+threads ran training 5x slower than on a quiet machine, one thread only 1.2x slower. An OpenMP
+worker whose core is taken holds every barrier up, and GNU OpenMP's workers spin for a while
+(``GOMP_SPINCOUNT``, about 3 ms by default) before they sleep. Making them sleep at once
+(``OMP_WAIT_POLICY=PASSIVE``, session 3's default) kept contended training at 0.64x of the best quiet
+speed but cost about 30 % on a quiet machine (``make demo`` went from 21.5 to 33.7 min). So the wait
+policy is left to OpenMP (the user may still set it), and the thread count follows the load instead:
 
-- ``quiet_openmp()`` sets ``OMP_WAIT_POLICY=PASSIVE`` (idle workers sleep at once; torch's CPU build
-  links GNU OpenMP, ``libgomp``, which reads it) and ``KMP_BLOCKTIME=0`` (the same for Intel's
-  OpenMP, should a build link that one), unless the user set them. OpenMP reads them when it is
-  loaded, i.e. at ``import torch``: ``panoptes/__init__.py`` calls it, so any ``import panoptes...``
-  before torch is in time, and child processes inherit the environment.
 - ``configure(n)`` sets torch's thread count: ``n`` when given (``--threads``), else
   ``OMP_NUM_THREADS`` when set (torch already honours it; we leave it), else the free cores:
   ``free_cores()``. An explicit choice (``n`` or ``OMP_NUM_THREADS``) stays for the process, so a
@@ -19,6 +17,13 @@ up. So:
   so a long pipeline (``make demo``) whose first stage ran beside another job does not keep one
   thread after that job ended; inside ``hold()`` (training holds it for its fit, so the closed-loop
   evaluation between epochs cannot change the trainer's threads) the current choice stays.
+- ``govern()``, called from the long loops (every training batch, every feature-cache chunk, every
+  runner tick, every collected episode), looks at most every ``GOVERN_EVERY_S`` at what *other*
+  processes used of the usable CPUs since its last look (``/proc/stat`` busy time less this
+  process's and its children's own CPU time, so our own spinning workers do not count), and moves a
+  free-core choice to the threads that fit: down at once (a taken core makes spinning workers
+  expensive within one step), up only after two looks in a row agree (no flapping). An explicit
+  choice is never changed.
 
 ``free_cores()`` counts the CPUs this process may run on (``sched_getaffinity``, capped by a cgroup
 CPU quota) and subtracts what other processes used over a short sample of ``/proc/stat`` (per-CPU
@@ -41,7 +46,8 @@ log = logging.getLogger(__name__)
 
 SAMPLE_S = 0.25  # how long /proc/stat is sampled
 FREE_FRACTION = 0.7  # of a CPU idle for it to count as one free core
-WAIT_POLICY_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
+GOVERN_EVERY_S = 2.0  # how often govern() looks at the other processes' CPU use
+MIN_WINDOW_S = 0.3  # a shorter look is mostly jiffy rounding (/proc/stat counts in 10 ms ticks)
 
 
 @dataclass(frozen=True)
@@ -65,12 +71,6 @@ def hold() -> Iterator[None]:
         yield
     finally:
         _held -= 1
-
-
-def quiet_openmp() -> None:
-    """Default the OpenMP wait policy to passive (see the module doc); the user's settings win."""
-    for key, value in WAIT_POLICY_ENV.items():
-        os.environ.setdefault(key, value)
 
 
 def usable_cpus() -> list[int]:
@@ -169,8 +169,120 @@ def current() -> ThreadChoice | None:
 
 def reset() -> None:
     """Forget the choice (tests; a long-lived process that wants to measure the free cores again)."""
-    global _choice
+    global _choice, _governor
     _choice = None
+    _governor = None
+
+
+# ---- following the load while a stage runs -------------------------------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    """Live descendants of ``pid`` (data-loader workers, render processes), from
+    ``/proc/PID/task/TID/children``; empty where the kernel does not provide it."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for tid in tasks:
+            try:
+                with open(f"/proc/{p}/task/{tid}/children") as f:
+                    kids = [int(x) for x in f.read().split()]
+            except (OSError, ValueError):
+                continue
+            out += kids
+            todo += kids
+    return out
+
+
+def own_cpu_jiffies() -> int:
+    """CPU time (clock ticks, the unit of /proc/stat) of this process's threads and its live children."""
+    total = 0
+    for pid in (os.getpid(), *_children(os.getpid())):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of proc(5))
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
+
+
+@dataclass
+class Governor:
+    """Moves a free-core thread choice with the other processes' load (see the module doc)."""
+
+    every_s: float = GOVERN_EVERY_S
+    _mark: tuple[float, int, int, int] | None = None  # (monotonic s, busy, total, own jiffies)
+    _up_votes: int = 0
+    changes: list[tuple[int, int, float]] | None = None  # (from, to, other processes' cores)
+
+    def poll(self, *, force: bool = False) -> int | None:
+        """Look (when ``every_s`` has passed, or ``force``; never over less than ``MIN_WINDOW_S``)
+        and change torch's threads if the load says so. Returns the new thread count when it
+        changed, else None."""
+        global _choice
+        if _choice is None or _choice.reason != "free cores":
+            return None
+        now = time.monotonic()
+        if self._mark is not None and now - self._mark[0] < (
+            MIN_WINDOW_S if force else max(self.every_s, MIN_WINDOW_S)
+        ):
+            return None
+        cpus = usable_cpus()
+        try:
+            times = _cpu_times()
+            own = own_cpu_jiffies()
+        except (OSError, ValueError):
+            return None
+        busy = sum(times[c][0] for c in cpus if c in times)
+        total = sum(times[c][1] for c in cpus if c in times)
+        mark, self._mark = self._mark, (now, busy, total, own)
+        if mark is None or total <= mark[2]:
+            return None
+        wall = (total - mark[2]) / max(1, sum(c in times for c in cpus))  # jiffies of one CPU
+        others = max(0.0, (busy - mark[1]) - (own - mark[3])) / wall
+        free = max(0.0, len(cpus) - others)
+        want = auto_threads(len(cpus), free)
+        import torch
+
+        have = torch.get_num_threads()
+        if want > have:
+            self._up_votes += 1
+            if self._up_votes < 2:
+                return None
+        self._up_votes = 0
+        if want == have:
+            return None
+        torch.set_num_threads(want)
+        _choice = ThreadChoice(want, "free cores", len(cpus), free)
+        if self.changes is not None:
+            self.changes.append((have, want, others))
+        log.info(
+            "torch threads %d -> %d: other processes used %.2f of %d CPUs over the last %.1f s",
+            have,
+            want,
+            others,
+            len(cpus),
+            now - mark[0],
+        )
+        return want
+
+
+_governor: Governor | None = None
+
+
+def govern() -> int | None:
+    """Called from the long loops: the process's ``Governor.poll()`` (cheap when not due)."""
+    global _governor
+    if _choice is None or _choice.reason != "free cores":
+        return None
+    if _governor is None:
+        _governor = Governor()
+    return _governor.poll()
 
 
 def add_argument(parser) -> None:

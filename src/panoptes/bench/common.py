@@ -17,14 +17,17 @@ slow spell hits all of them alike, and ratios of medians are what to compare acr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
 import platform
 import resource
+import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -41,6 +44,7 @@ def log(message: str) -> None:
 
 
 CONTEND = 0  # set by the command line while --contend N processes run
+CONTEND_AFTER = 0.0  # seconds into the run they started (--contend-after)
 
 
 # ---- the machine --------------------------------------------------------------------------------------
@@ -71,7 +75,9 @@ def machine() -> dict[str, Any]:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
         "contend": CONTEND,  # busy processes this bench started beside itself (--contend)
+        "contend_after_s": CONTEND_AFTER,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+        "gomp_spincount": os.environ.get("GOMP_SPINCOUNT", ""),
     }
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
@@ -92,22 +98,65 @@ def set_threads(n: int | None) -> None:
 
 
 @contextmanager
-def busy_processes(n: int, settle_s: float = 0.5) -> Iterator[list[int]]:
+def busy_processes(n: int, settle_s: float = 0.5, delay_s: float = 0.0) -> Iterator[list[int]]:
     """``n`` processes spinning one core each (``--contend N``: a stand-in for other work on the
     machine) for the duration of the block; yields their pids. They are started ``settle_s`` before
-    the block runs (so a thread choice made in it sees them) and killed after it, whatever happens."""
-    # Each spins until it is killed or its parent is gone (a killed bench leaves nothing behind).
-    spin = f"import os\nwhile os.getppid() == {os.getpid()}:\n    for _ in range(1_000_000): pass"
-    procs = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(n)]
+    the block runs (so a thread choice made in it sees them) and killed after it, whatever happens.
+
+    With ``delay_s`` > 0 they start that long after the block began instead (``--contend-after``:
+    other work that arrives while a stage runs, which only ``panoptes.threads.govern`` can follow).
+
+    They are not our children (a launcher starts each and exits), as another user's job would not
+    be: ``panoptes.threads`` counts this process's children as its own load."""
+    # Each spins until it is killed or this process is gone (a killed bench leaves nothing behind).
+    me = os.getpid()
+    spin = (
+        "import os\nwhile True:\n    for _ in range(1_000_000): pass\n"
+        f"    try: os.kill({me}, 0)\n    except ProcessLookupError: break"
+    )
+    launch = (
+        "import subprocess, sys\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {spin!r}], start_new_session=True, stdin=subprocess.DEVNULL,"
+        " stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\nprint(p.pid)"
+    )
+    pids: list[int] = []
+
+    def start() -> None:
+        for _ in range(n):
+            out = subprocess.run([sys.executable, "-c", launch], capture_output=True, text=True, check=True)
+            pids.append(int(out.stdout.split()[-1]))
+        if delay_s > 0:
+            log(f"{n} busy process(es) started, {delay_s:g} s into the run")
+
+    timer = threading.Timer(delay_s, start) if delay_s > 0 and n else None
     try:
-        if procs:
-            time.sleep(settle_s)
-        yield [p.pid for p in procs]
+        if timer is not None:
+            timer.daemon = True
+            timer.start()
+        else:
+            start()
+            if pids:
+                time.sleep(settle_s)
+        yield pids
     finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait()
+        if timer is not None:
+            timer.cancel()
+            timer.join()
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 5.0
+        for pid in pids:  # gone (reaped by whoever adopted it, or a zombie that uses no CPU)
+            while time.monotonic() < deadline and _running(pid):
+                time.sleep(0.01)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
 
 
 # ---- statistics and figures -----------------------------------------------------------------------------
@@ -288,7 +337,11 @@ def isolated(fn: Callable[..., dict[str, Any]], timeout_s: float = 3600, **kwarg
     ``fn`` must be a module-level function; its arguments and result must pickle."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_isolated_main, args=(queue, fn, kwargs, threads()))
+    from panoptes.threads import current
+
+    choice = current()  # a free-core choice is made again in the child (and follows the load there)
+    n = None if choice is not None and choice.reason == "free cores" else threads()
+    proc = ctx.Process(target=_isolated_main, args=(queue, fn, kwargs, n))
     proc.start()
     try:
         status, payload = queue.get(timeout=timeout_s)

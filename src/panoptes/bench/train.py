@@ -158,6 +158,7 @@ def train_steps(
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import Callback
 
+    from panoptes.training.callbacks import FollowTheLoad
     from panoptes.training.ema import PowerEMA
 
     cfg = _cfg(**common, feature_cache=feature_cache, jitter_variants=jitter_variants)
@@ -193,7 +194,7 @@ def train_steps(
         enable_progress_bar=False,
         enable_model_summary=False,
         precision=cfg.train.precision,
-        callbacks=[ema, StepClock()],  # the clock last: after the EMA update
+        callbacks=[ema, FollowTheLoad(), StepClock()],  # the clock last: after the EMA update
     )
     trainer.fit(system, datamodule=datamodule)
     step_s = [b - a for a, b in zip(ends, ends[1:])][1:]  # drop the first interval (warm-up)

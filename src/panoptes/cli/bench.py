@@ -67,6 +67,14 @@ def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
         help="start N busy processes (one core each) for the duration of the run: throughput with other work",
     )
     p.add_argument(
+        "--contend-after",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="start the --contend processes S seconds into the run instead of before it (the thread count "
+        "then has to follow the load mid-run)",
+    )
+    p.add_argument(
         "--weights", default="random", help="encoder.weights (default random: speed does not depend on them)"
     )
     p.add_argument("overrides", nargs="*", help="config overrides such as diffusion.inference_steps=8")
@@ -80,13 +88,15 @@ def _runner(module: str):
             raise ConfigError(f"--repeats must be >= 1, got {args.repeats}")
         if args.contend < 0:
             raise ConfigError(f"--contend must be >= 0, got {args.contend}")
-        with common.busy_processes(args.contend):
-            common.CONTEND = args.contend
+        if args.contend_after < 0:
+            raise ConfigError(f"--contend-after must be >= 0, got {args.contend_after}")
+        with common.busy_processes(args.contend, delay_s=args.contend_after):
+            common.CONTEND, common.CONTEND_AFTER = args.contend, args.contend_after
             try:
                 common.set_threads(args.threads)  # after the busy processes started: the free cores see them
                 importlib.import_module(module).run(args)
             finally:
-                common.CONTEND = 0
+                common.CONTEND, common.CONTEND_AFTER = 0, 0.0
         return 0
 
     return run

@@ -52,6 +52,7 @@ import torch
 
 from panoptes import threads
 from panoptes.config import FeaturePrecision
+from panoptes.cpu import has_amx_bf16
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
 from panoptes.data.writer import atomic_write_text, read_manifest
@@ -113,7 +114,10 @@ class CacheSettings:
             raise ValueError(
                 f"feature precision must be one of {[p.value for p in FeaturePrecision]}, got {self.precision!r}"
             )
-        object.__setattr__(self, "precision", FeaturePrecision(self.precision))
+        precision = FeaturePrecision(self.precision)
+        if precision is FeaturePrecision.AUTO:  # resolved here, so the cache key names what was built
+            precision = FeaturePrecision.BF16 if has_amx_bf16() else FeaturePrecision.FP32
+        object.__setattr__(self, "precision", precision)
         if self.jitter_variants < 0:
             raise ValueError(f"jitter_variants must be >= 0, got {self.jitter_variants}")
         if self.jitter_variants and not self.jitter_id:
@@ -329,6 +333,7 @@ def _compute_episode(
                 if err is not None:
                     errors.append(_error_record(int(idx[i]), err, stats))
             good = [i for i in range(len(chunk)) if chunk.images[i] is not None]
+            threads.govern()  # follow the other processes' load (cheap when not due)
             if good:
                 images = np.stack([chunk.images[i] for i in good])  # (n, N, H, W, 3)
                 feats = _encode(encoder, images, V, jitter, generator, device, settings.precision)  # (n, N, V, F)

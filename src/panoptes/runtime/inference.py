@@ -38,14 +38,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from functools import cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from panoptes.cpu import has_amx_bf16
 from panoptes.runtime.denoiser import CachedKVDenoiser
 
 
@@ -94,16 +93,7 @@ class InferenceConfig:
             )
 
 
-@cache
-def cpu_has_amx_bf16() -> bool:
-    """Whether this CPU has AMX-BF16 tiles (where bf16 matrix products are several times faster)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        flags = ""
-    if " amx_bf16" in flags:
-        return True
-    return torch.backends.cpu.get_cpu_capability().upper().startswith("AMX")
+cpu_has_amx_bf16 = has_amx_bf16  # the name the tests and benches import
 
 
 def use_bf16(precision: Precision | str, device: torch.device, width: int | None = None) -> bool:

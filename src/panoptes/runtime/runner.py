@@ -24,6 +24,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from panoptes import threads
 from panoptes.runtime.interfaces import Clock, JointSink
 from panoptes.runtime.observer import ObservationAssembler
 
@@ -171,6 +172,7 @@ class ChunkRunner:
                 break
             if stop is not None and stop():
                 break
+            threads.govern()  # another process took a core or gave one back: follow it (cheap when not due)
             observed = t >= next_obs - 1e-9
             if observed:
                 self.assembler.sample()

@@ -105,6 +105,7 @@ def run_expert_episode(
     n_ticks = int(round(task.episode_seconds * env.config.control_hz))
     index = 0
     for tick in range(n_ticks):
+        threads.govern()  # follow the other processes' load (cheap when not due)
         target = expert.act(env.model, env.data)
         if record is not None and tick % per_obs == 0:
             state = env.read_joints()

@@ -15,7 +15,7 @@ from typing import TextIO
 
 from lightning.pytorch.callbacks import Callback
 
-from panoptes import catalogue
+from panoptes import catalogue, threads
 from panoptes.progress import format_seconds
 
 BEST = "best-closed-loop.ckpt"
@@ -68,10 +68,19 @@ class EpochLine(Callback):
         return min(estimates) if estimates else None
 
 
+class FollowTheLoad(Callback):
+    """After every training batch, ``panoptes.threads.govern()``: fewer torch threads at once when
+    another process takes a core, more again when it gives the core back (a free-core choice only;
+    ``--threads`` and ``OMP_NUM_THREADS`` stay)."""
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        threads.govern()
+
+
 def panoptes_callbacks(cfg, run_dir: Path, stream: TextIO | None = None) -> list[Callback]:
-    """The callbacks ``train`` adds from the config: closed-loop evaluation when ``closed_loop.enabled``,
-    and the per-epoch line when there is no terminal to draw a progress bar on (or no bar)."""
-    out: list[Callback] = []
+    """The callbacks ``train`` adds from the config: the thread count that follows the load (always),
+    closed-loop evaluation when ``closed_loop.enabled``, and the per-epoch line when there is no terminal to draw a progress bar on (or no bar)."""
+    out: list[Callback] = [FollowTheLoad()]
     if cfg.closed_loop.enabled:
         out.append(catalogue.training_callbacks.get("closed-loop")(cfg, run_dir))
     stream = stream or sys.stderr
