@@ -148,7 +148,7 @@ def test_the_governor_drops_a_thread_when_another_process_takes_a_core_and_takes
         os.sched_setaffinity(0, cpus)
         threads.reset()
         assert threads.configure(why="training").threads == 2
-        gov = threads.Governor(every_s=0.0, changes=[])
+        gov = threads.Governor(every_s=0.0)
         gov.poll()  # the first look only marks
         assert gov.poll() is None  # and a look over less than MIN_WINDOW_S waits
         _spin(0.6)  # we use a core ourselves: that is not another process's load

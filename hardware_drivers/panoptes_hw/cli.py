@@ -250,6 +250,8 @@ def cmd_cameras_status(args) -> int:
 
 
 def cmd_rollout(args) -> int:
+    import numpy as np
+
     from panoptes.data.writer import ShardWriter
     from panoptes.training.checkpoint import load_policy
     from panoptes_hw.clock import MonotonicClock
@@ -310,6 +312,12 @@ def cmd_rollout(args) -> int:
         print(
             f"rollout: {result.ticks} ticks, {result.chunks} chunks, {result.skipped_actions} actions skipped "
             f"(latency), velocity limit hit on {result.velocity_limited} ticks"
+            + (
+                f"; chunk latency p50 {np.percentile(result.inference_s, 50) * 1e3:.0f} ms, "
+                f"p95 {np.percentile(result.inference_s, 95) * 1e3:.0f} ms"
+                if result.inference_s
+                else ""
+            )
             + (", EMERGENCY STOP" if result.estopped else ""),
             file=sys.stderr,
         )

@@ -40,7 +40,7 @@ import math
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +218,7 @@ class Governor:
     every_s: float = GOVERN_EVERY_S
     _mark: tuple[float, int, int, int] | None = None  # (monotonic s, busy, total, own jiffies)
     _up_votes: int = 0
-    changes: list[tuple[int, int, float]] | None = None  # (from, to, other processes' cores)
+    changes: list[tuple[int, int, float]] = field(default_factory=list)  # (from, to, other processes' cores)
 
     def poll(self, *, force: bool = False) -> int | None:
         """Look (when ``every_s`` has passed, or ``force``; never over less than ``MIN_WINDOW_S``)
@@ -259,8 +259,7 @@ class Governor:
             return None
         torch.set_num_threads(want)
         _choice = ThreadChoice(want, "free cores", len(cpus), free)
-        if self.changes is not None:
-            self.changes.append((have, want, others))
+        self.changes.append((have, want, round(others, 2)))
         log.info(
             "torch threads %d -> %d: other processes used %.2f of %d CPUs over the last %.1f s",
             have,
@@ -273,6 +272,11 @@ class Governor:
 
 
 _governor: Governor | None = None
+
+
+def governor_changes() -> list[tuple[int, int, float]]:
+    """What ``govern()`` changed in this process: (threads before, after, other processes' cores)."""
+    return list(_governor.changes) if _governor is not None else []
 
 
 def govern() -> int | None:

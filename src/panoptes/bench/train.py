@@ -27,6 +27,7 @@ from pathlib import Path
 from statistics import median
 from typing import Any
 
+from panoptes import threads
 from panoptes.bench.common import Figure, emit, log, measured, target
 from panoptes.bench.workloads import REFERENCE, bench_config, config_summary, is_paper_config
 
@@ -211,6 +212,7 @@ def train_steps(
         "params_trainable": trainable,
         "params_frozen": frozen,
         "images_per_step": 0 if feature_cache else common["batch"] * cfg.policy.T_o * len(datamodule.camera_names),
+        "thread_changes": threads.governor_changes(),  # (before, after, other processes' cores) while it ran
     }
 
 
@@ -252,6 +254,7 @@ def _figures(cfg, args, batch: int, results: dict[str, dict], variants: dict[str
             "step_s": median(r["step_s"]),
             "peak_rss_mb": r["peak_rss_mb"],
             "images_encoded_per_step": r["images_per_step"],
+            "thread_changes": r.get("thread_changes", []),
         }
         if stored:
             extra["stored_reference"] = stored
