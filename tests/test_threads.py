@@ -138,6 +138,9 @@ def test_the_governor_drops_a_thread_when_another_process_takes_a_core_and_takes
     process ends, two looks in a row bring the second thread back."""
     import torch
 
+    usable, free = threads.free_cores(sample_s=0.5)
+    if free < usable - 0.3:  # the check measures other processes: it needs them quiet to begin with
+        pytest.skip(f"other processes use {usable - free:.1f} cores: the governor would rightly drop a thread")
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     old, saved = torch.get_num_threads(), threads.current()
     cpus = set(sorted(os.sched_getaffinity(0))[:2])
