@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from panoptes.config import DataConfig, ExperimentConfig, ObservationConfig, PolicyConfig, TrainConfig
 from panoptes.data.datamodule import DemoDataModule
 from panoptes.data.features import CacheSettings, FeatureWindows, build_feature_cache
+from panoptes.data.plan import WindowSpec, batches_per_rank, plan_slot
 from panoptes.data.reader import (
     CorruptSampleError,
     CorruptShardError,
@@ -32,7 +33,7 @@ from panoptes.data.reader import (
 from panoptes.data.schema import StepRecord
 from panoptes.data.statistics import NormalizerStats, compute_statistics
 from panoptes.data.synthetic import gradient_images, write_synthetic_dataset
-from panoptes.data.windows import ImageWindows, WindowLoader, WindowSpec, batches_per_rank, plan_slot
+from panoptes.data.windows import ImageWindows, WindowLoader
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
 from panoptes.robot import get_robot
 from panoptes.robot.kinematics import CameraKinematics

@@ -99,8 +99,8 @@ def _free_port() -> int:
 
 
 def test_ddp_two_cpu_ranks_see_every_window_exactly_once(tmp_path):
+    from panoptes.data.plan import WindowSpec
     from panoptes.data.synthetic import write_synthetic_dataset
-    from panoptes.data.windows import WindowSpec
     from panoptes.robot import get_robot
 
     robot = get_robot("robopanoptes")

@@ -84,8 +84,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def _dataset(cfg, root: Path, windows: int, image_size: int | None) -> Path:
+    from panoptes.data.plan import WindowSpec
     from panoptes.data.synthetic import write_synthetic_dataset
-    from panoptes.data.windows import WindowSpec
     from panoptes.encoders.base import build_encoder
     from panoptes.observations import get_variant
     from panoptes.robot.registry import get_robot

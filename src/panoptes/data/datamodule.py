@@ -5,7 +5,7 @@ cameras were recorded, computes ``.stats`` on the train split, and finds the ima
 ``data.feature_cache`` it builds or reuses the frozen-feature cache (``prepare_data`` does that once
 per node under DDP; ``setup`` then only reuses it) and the loaders yield ``features`` instead of
 ``images``. Loaders are ``WindowLoader``s over the manifest's train/val episodes: the plan in
-``panoptes.data.windows`` splits them exactly once over ranks (the trainer's, or torch.distributed's)
+``panoptes.data.plan`` splits them exactly once over ranks (the trainer's, or torch.distributed's)
 and workers, with the trainer's epoch as the shuffle seed.
 
 Batches: ``images`` uint8 (B, T_o, N_cam, H, W, 3) or ``features`` float32 (B, T_o, N_cam, F),
@@ -31,9 +31,10 @@ from panoptes.data.features import (
     FeatureWindows,
     build_feature_cache,
 )
+from panoptes.data.plan import WindowSpec
 from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.statistics import NormalizerStats, check_robot, compute_statistics
-from panoptes.data.windows import ImageWindows, LoaderStats, PlannedWindows, WindowLoader, WindowSpec
+from panoptes.data.windows import ImageWindows, LoaderStats, PlannedWindows, WindowLoader
 from panoptes.data.writer import read_manifest
 from panoptes.errors import DataError
 from panoptes.observations import get_variant

@@ -53,8 +53,9 @@ import torch
 from panoptes import threads
 from panoptes.config import FeaturePrecision
 from panoptes.cpu import has_amx_bf16
+from panoptes.data.plan import SlotPlan, WindowSpec
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
-from panoptes.data.windows import LoaderStats, PlannedWindows, SlotPlan, Window, WindowSpec
+from panoptes.data.windows import LoaderStats, PlannedWindows, Window
 from panoptes.data.writer import atomic_write_text, read_manifest
 from panoptes.errors import DataError
 from panoptes.progress import Progress
