@@ -28,11 +28,11 @@ from panoptes.data.reader import (
     CorruptShardError,
     episode_sources,
     iter_step_chunks,
-    validate_dataset,
 )
 from panoptes.data.schema import StepRecord
 from panoptes.data.statistics import NormalizerStats, compute_statistics
 from panoptes.data.synthetic import gradient_images, write_synthetic_dataset
+from panoptes.data.validate import validate_dataset
 from panoptes.data.windows import ImageWindows, WindowLoader
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
 from panoptes.robot import get_robot

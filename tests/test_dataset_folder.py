@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from panoptes.data.reader import validate_dataset
 from panoptes.data.schema import Frame, StepRecord
+from panoptes.data.validate import validate_dataset
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
 from panoptes.errors import BusyError, DataError
 from panoptes.robot import get_robot

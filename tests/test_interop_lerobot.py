@@ -12,8 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from panoptes.cli.main import main
-from panoptes.data.reader import episode_sources, iter_step_chunks, validate_dataset
+from panoptes.data.reader import episode_sources, iter_step_chunks
 from panoptes.data.synthetic import write_synthetic_dataset
+from panoptes.data.validate import validate_dataset
 from panoptes.interop.lerobot import LeRobotFormatError, import_lerobot, validate_lerobot
 from panoptes.interop.lerobot_export import export_lerobot
 from panoptes.interop.video import VideoReader

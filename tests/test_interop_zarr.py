@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from panoptes.cli.main import main
-from panoptes.data.reader import decode_jpeg, episode_sources, iter_step_chunks, validate_dataset
+from panoptes.data.reader import decode_jpeg, episode_sources, iter_step_chunks
+from panoptes.data.validate import validate_dataset
 from panoptes.data.writer import read_manifest
 from panoptes.interop.robopanoptes_zarr import (
     RELEASE_CAMERAS,

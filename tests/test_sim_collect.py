@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from panoptes.data.reader import validate_dataset
+from panoptes.data.validate import validate_dataset
 from panoptes.data.writer import read_manifest
 from panoptes.robot import get_robot
 from panoptes.sim import collect as collect_mod

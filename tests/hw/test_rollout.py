@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from panoptes.data.reader import validate_dataset
+from panoptes.data.validate import validate_dataset
 from panoptes.data.writer import ShardWriter, read_manifest
 from panoptes.runtime.interfaces import FrameSource, JointSink, JointSource
 from panoptes_hw.cameras import CameraConfig, CameraRigConfig, FakeCameraConfig

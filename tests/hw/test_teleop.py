@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from panoptes.config import DataConfig, ExperimentConfig, ObservationConfig, PolicyConfig, TrainConfig
-from panoptes.data.reader import episode_sources, iter_step_chunks, validate_dataset
+from panoptes.data.reader import episode_sources, iter_step_chunks
+from panoptes.data.validate import validate_dataset
 from panoptes.data.writer import ShardWriter, read_manifest
 from panoptes_hw.cameras import CameraConfig, CameraRig, CameraRigConfig
 from panoptes_hw.clock import MonotonicClock

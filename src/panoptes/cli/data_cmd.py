@@ -101,7 +101,7 @@ def run_validate(args: argparse.Namespace) -> int:
 
         report = validate_lerobot(args.root, decode=not args.no_decode)
     else:
-        from panoptes.data.reader import validate_dataset
+        from panoptes.data.validate import validate_dataset
         from panoptes.robot import get_robot
 
         robot = get_robot(args.robot) if args.robot else None

@@ -1,4 +1,4 @@
-"""Reading demonstration shards: decoded steps, corruption errors, and dataset validation.
+"""Reading demonstration shards: decoded steps and corruption errors.
 
 One shard holds one episode (``panoptes.data.writer``). ``iter_step_chunks`` streams a shard's samples
 in order, parses each ``meta.json`` and decodes the JPEGs of the requested cameras with OpenCV
@@ -10,8 +10,7 @@ Corruption (a sample that does not parse or decode, a truncated or short shard) 
 ``skip_corrupt=True`` it is reported in the chunk instead (``meta_ok``/``images_ok`` False and the
 error attached), so the caller can drop what depended on it and count it; nothing is made up.
 
-``validate_dataset(root)`` checks every shard against the manifest and its sidecar and returns a
-report (the simulator's tests call it on collected shards).
+Checking a whole dataset against its manifest is ``panoptes.data.validate``.
 """
 
 from __future__ import annotations
@@ -21,16 +20,15 @@ import math
 import os
 import tarfile
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from panoptes.data.schema import META_FIELD, image_field, sample_key
-from panoptes.data.writer import MANIFEST, build_manifest, read_manifest
+from panoptes.data.writer import read_manifest
 from panoptes.errors import UserError
-from panoptes.robot.description import RobotDescription
 
 _FIX = (
     "re-record the episode, or delete its shard and sidecar ({sidecar}) and let the writer rebuild the "
@@ -127,7 +125,10 @@ class StepChunk:
 
 
 @dataclass(slots=True)
-class _Raw:
+class RawSample:
+    """One sample as read from the tar, nothing decoded: its meta (None when unusable), the JPEG bytes of
+    the cameras asked for, every field name it holds, and the error that made it unusable, if any."""
+
     index: int
     key: str
     meta: dict[str, Any] | None
@@ -136,8 +137,10 @@ class _Raw:
     fields: tuple[str, ...] = ()
 
 
-def _parse_sample(src: EpisodeSource, index: int, key: str, fields: dict[str, bytes], cameras: Sequence[str]) -> _Raw:
-    raw = _Raw(index=index, key=key, meta=None, jpegs={}, fields=tuple(sorted(fields)))
+def _parse_sample(
+    src: EpisodeSource, index: int, key: str, fields: dict[str, bytes], cameras: Sequence[str]
+) -> RawSample:
+    raw = RawSample(index=index, key=key, meta=None, jpegs={}, fields=tuple(sorted(fields)))
     try:
         if META_FIELD not in fields:
             raise ValueError(f"no {META_FIELD} field (fields: {sorted(fields)})")
@@ -192,9 +195,9 @@ def has_end_marker(path: Path) -> bool:
         return f.read(1024) == bytes(1024)
 
 
-def _iter_raw(
+def iter_raw_samples(
     src: EpisodeSource, cameras: Sequence[str], stop: int, skip_corrupt: bool, all_fields: bool = False
-) -> Iterator[_Raw]:
+) -> Iterator[RawSample]:
     """Parsed samples 0 .. stop-1. A sample is yielded once the next one has begun (or the archive
     ended whole), so a sample cut off by a truncation is reported as the shard's loss, not as a bad
     sample."""
@@ -236,7 +239,7 @@ def _iter_raw(
         if not skip_corrupt:
             raise e from None
         for i in range(e.first_missing, stop):  # everything from here on is lost: say so, step by step
-            yield _Raw(index=i, key=sample_key(src.episode_id, i), meta=None, jpegs={}, error=e)
+            yield RawSample(index=i, key=sample_key(src.episode_id, i), meta=None, jpegs={}, error=e)
 
 
 def decode_jpeg(data: bytes) -> np.ndarray | None:
@@ -246,7 +249,7 @@ def decode_jpeg(data: bytes) -> np.ndarray | None:
     return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _decode_step(src: EpisodeSource, raw: _Raw, cameras: Sequence[str], hw: tuple[int, int] | None) -> np.ndarray:
+def _decode_step(src: EpisodeSource, raw: RawSample, cameras: Sequence[str], hw: tuple[int, int] | None) -> np.ndarray:
     """(N_cam, H, W, 3) for one step; raises CorruptSampleError naming the camera. Each JPEG is
     decoded once and converted to RGB straight into its slot of the step's array (no extra copy)."""
     cv2 = _cv2()
@@ -292,8 +295,8 @@ def iter_step_chunks(
     col = np.array([src.recorded_cameras.index(c) for c in cameras], dtype=np.int64)
     stop = src.length if stop is None else min(stop, src.length)
     hw = image_hw
-    batch: list[_Raw] = []
-    for raw in _iter_raw(src, cameras, stop, skip_corrupt):
+    batch: list[RawSample] = []
+    for raw in iter_raw_samples(src, cameras, stop, skip_corrupt):
         batch.append(raw)
         if len(batch) >= decode_batch:
             chunk, hw = _make_chunk(src, batch, cameras, col, decode, skip_corrupt, hw)
@@ -305,7 +308,7 @@ def iter_step_chunks(
 
 def _make_chunk(
     src: EpisodeSource,
-    batch: list[_Raw],
+    batch: list[RawSample],
     cameras: Sequence[str],
     col: np.ndarray,
     decode: Callable[[int], bool] | None,
@@ -345,165 +348,3 @@ def _make_chunk(
             chunk.errors[i] = error  # meta_ok stays True when only an image is bad
             chunk.images_ok[i] = False
     return chunk, hw
-
-
-# ---- validation -------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, kw_only=True)
-class Problem:
-    file: str
-    key: str | None
-    message: str
-
-    def __str__(self) -> str:
-        return f"{self.file}" + (f" [{self.key}]" if self.key else "") + f": {self.message}"
-
-
-@dataclass(kw_only=True)
-class DatasetReport:
-    """What ``validate_dataset`` found. ``ok`` is True when there are no problems."""
-
-    root: Path
-    n_episodes: int = 0
-    n_steps: int = 0
-    cameras: list[str] = field(default_factory=list)
-    image_shapes: dict[str, list[tuple[int, int]]] = field(default_factory=dict)  # camera -> distinct (H, W)
-    problems: list[Problem] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
-
-    def add(self, file: str | Path, key: str | None, message: str) -> None:
-        self.problems.append(Problem(file=str(file), key=key, message=message))
-
-    def summary(self, limit: int = 20) -> str:
-        head = f"{self.root}: {self.n_episodes} episodes, {self.n_steps} steps, {len(self.problems)} problem(s)"
-        lines = [str(p) for p in self.problems[:limit]]
-        if len(self.problems) > limit:
-            lines.append(f"... and {len(self.problems) - limit} more")
-        return "\n  ".join([head, *lines])
-
-    def raise_for_problems(self) -> None:
-        if self.problems:
-            raise ValueError(self.summary())
-
-
-def validate_dataset(
-    root: str | os.PathLike, robot: RobotDescription | None = None, *, decode: bool = True
-) -> DatasetReport:
-    """Check every shard against the manifest and the sidecars: sample count and keys, fields (one JPEG
-    per manifest camera + meta.json), meta lengths, joints equal to the sidecar's, per-episode min/max,
-    image decodability and sizes (``decode=False`` skips decoding), stray shards. With ``robot``, also
-    the description id. Raises only when ``root`` is not a dataset; everything else is reported."""
-    root = Path(root)
-    manifest = read_manifest(root)
-    report = DatasetReport(
-        root=root,
-        cameras=list(manifest["cameras"]),
-        n_episodes=len(manifest["episodes"]),
-        n_steps=sum(int(e["length"]) for e in manifest["episodes"]),
-    )
-    mpath = root / MANIFEST
-    if robot is not None and manifest.get("description_id") != robot.description_id:
-        report.add(
-            mpath,
-            None,
-            f"description_id {manifest.get('description_id')!r} is not the robot's {robot.description_id!r}",
-        )
-    if manifest.get("n_episodes") != report.n_episodes or manifest.get("n_steps") != report.n_steps:
-        report.add(
-            mpath,
-            None,
-            f"n_episodes/n_steps {manifest.get('n_episodes')}/{manifest.get('n_steps')} disagree with the episode list ({report.n_episodes}/{report.n_steps})",
-        )
-    if manifest.get("stats") != build_manifest({}, _entries(manifest))["stats"]:
-        report.add(mpath, None, "stats disagree with the episodes' min/max")
-    listed = {e["shard"] for e in manifest["episodes"]}
-    for stray in sorted(p.name for p in root.glob("*.tar") if p.name not in listed):
-        report.add(
-            root / stray, None, "shard not in the manifest (no sidecar? re-open the writer to rebuild the manifest)"
-        )
-    shapes: dict[str, set[tuple[int, int]]] = {c: set() for c in report.cameras}
-    for entry, src in zip(manifest["episodes"], episode_sources(root, manifest)):
-        _validate_episode(root, entry, src, report, shapes, decode)
-    report.image_shapes = {c: sorted(s) for c, s in shapes.items()}
-    distinct = {s for ss in shapes.values() for s in ss}
-    if len(distinct) > 1:
-        report.add(root, None, f"images come in several sizes {sorted(distinct)}; batches need one size")
-    return report
-
-
-def _entries(manifest: dict[str, Any]) -> list[Any]:
-    from panoptes.data.writer import EpisodeEntry
-
-    return [EpisodeEntry(**e) for e in manifest["episodes"]]
-
-
-def _validate_episode(
-    root: Path,
-    entry: dict[str, Any],
-    src: EpisodeSource,
-    report: DatasetReport,
-    shapes: dict[str, set[tuple[int, int]]],
-    decode: bool,
-) -> None:
-    sidecar_path = root / f"{src.episode_id}.json"
-    if not src.path.exists():
-        report.add(src.path, None, "shard listed in the manifest does not exist")
-        return
-    sidecar_joints = None
-    try:
-        sidecar = json.loads(sidecar_path.read_text())
-        if sidecar.get("entry") != entry:
-            report.add(sidecar_path, None, "sidecar entry differs from the manifest's")
-        sidecar_joints = np.asarray(sidecar["joints"], dtype=np.float64)
-        if sidecar_joints.shape != (src.length, src.n_joints):
-            report.add(
-                sidecar_path, None, f"joints have shape {sidecar_joints.shape}, expected {(src.length, src.n_joints)}"
-            )
-            sidecar_joints = None
-    except (OSError, ValueError, KeyError) as e:
-        report.add(sidecar_path, None, f"sidecar unreadable: {e}")
-    expected_fields = {META_FIELD, *(image_field(c) for c in src.recorded_cameras)}
-    joints, actions = [], []
-    for raw in _iter_raw(src, src.recorded_cameras, src.length, skip_corrupt=True, all_fields=True):
-        if isinstance(raw.error, CorruptShardError):
-            report.add(src.path, raw.error.key, raw.error.reason)
-            return
-        if raw.error is not None:
-            report.add(src.path, raw.key, raw.error.reason)
-            continue
-        extra = sorted(set(raw.fields) - expected_fields)
-        if extra:
-            report.add(
-                src.path,
-                raw.key,
-                f"unexpected field(s) {extra}; the manifest's cameras are {list(src.recorded_cameras)}",
-            )
-        joints.append(raw.meta["joints"])
-        actions.append(raw.meta["action"])
-        if len(raw.meta["cam_timestamp"]) != len(src.recorded_cameras):
-            report.add(
-                src.path,
-                raw.key,
-                f"cam_timestamp holds {len(raw.meta['cam_timestamp'])} values, expected {len(src.recorded_cameras)}",
-            )
-        if decode:
-            for c, data in raw.jpegs.items():
-                img = decode_jpeg(data)
-                if img is None:
-                    report.add(src.path, raw.key, f"camera {c!r}: JPEG does not decode")
-                else:
-                    shapes[c].add(img.shape[:2])
-    if not has_end_marker(src.path):
-        report.add(src.path, None, "no end-of-archive marker: the file was cut short (copy it again or re-record)")
-    if len(joints) != src.length:
-        return
-    j, a = np.asarray(joints), np.asarray(actions)
-    if sidecar_joints is not None and not np.allclose(j, sidecar_joints, atol=1e-9):
-        report.add(src.path, None, f"joints differ from the sidecar {sidecar_path.name}")
-    for name, x in (("joints", j), ("action", a)):
-        if not (np.allclose(x.min(0), entry[f"{name}_min"]) and np.allclose(x.max(0), entry[f"{name}_max"])):
-            report.add(src.path, None, f"{name} min/max differ from the manifest entry")

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from panoptes.data.reader import DatasetReport
 from panoptes.data.schema import StepRecord
+from panoptes.data.validate import DatasetReport
 from panoptes.data.writer import ShardWriter
 from panoptes.robot.description import RobotDescription
 from panoptes.runtime.interfaces import Frame
