@@ -21,7 +21,8 @@ import torch.nn.functional as F
 
 from panoptes.config import DataConfig, ExperimentConfig, ObservationConfig, PolicyConfig, TrainConfig
 from panoptes.data.datamodule import DemoDataModule
-from panoptes.data.features import CacheSettings, FeatureWindows, build_feature_cache
+from panoptes.data.feature_dataset import FeatureWindows
+from panoptes.data.features import CacheSettings, build_feature_cache
 from panoptes.data.plan import WindowSpec, batches_per_rank, plan_slot
 from panoptes.data.reader import (
     CorruptSampleError,

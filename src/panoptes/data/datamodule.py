@@ -23,12 +23,12 @@ import lightning.pytorch as pl
 import torch
 
 from panoptes.config import ExperimentConfig
+from panoptes.data.feature_dataset import FeatureWindows
 from panoptes.data.features import (
     CacheEncoder,
     CacheSettings,
     FeatureCache,
     FeatureJitter,
-    FeatureWindows,
     build_feature_cache,
 )
 from panoptes.data.plan import WindowSpec

@@ -1,4 +1,4 @@
-"""The frozen-feature cache: a frozen encoder run once over every frame, then training on features.
+"""Building the frozen-feature cache: a frozen encoder run once over every frame, its features stored.
 
 For every episode and every camera the variant needs, each frame goes through
 ``encoder(encoder.normalize(encoder.resize(images)))`` under ``torch.no_grad`` (optionally bf16
@@ -31,6 +31,8 @@ jitter identity, and the dataset folder. The content key of each episode hashes 
 and its shard's size and mtime. A change to the config builds a new cache folder; a change to the
 data rebuilds only the episodes that changed (stale episode folders are removed, new episodes are
 added). Each episode folder is built under a temporary name and renamed into place when complete.
+
+Training reads the cache back through ``panoptes.data.feature_dataset.FeatureWindows``.
 """
 
 from __future__ import annotations
@@ -41,8 +43,7 @@ import logging
 import os
 import shutil
 import socket
-from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -53,11 +54,9 @@ import torch
 from panoptes import threads
 from panoptes.config import FeaturePrecision
 from panoptes.cpu import has_amx_bf16
-from panoptes.data.plan import SlotPlan, WindowSpec
 from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
-from panoptes.data.windows import LoaderStats, PlannedWindows, Window
+from panoptes.data.windows import LoaderStats
 from panoptes.data.writer import atomic_write_text, read_manifest
-from panoptes.errors import DataError
 from panoptes.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -395,106 +394,3 @@ def _encode(
                 f = encoder(encoder.normalize(p))  # (n*N, F)
             out.append(f.float().reshape(n, N, -1))
     return torch.stack(out, dim=2).cpu().numpy()
-
-
-# ---- training on the cache --------------------------------------------------------------------------
-
-
-class FeatureWindows(PlannedWindows):
-    """Windows of cached features, read from memory-mapped episode files (random access, so a slot's
-    windows are fully permuted instead of going through a shuffle buffer)."""
-
-    obs_key = "features"
-    stream_shuffle = False
-    _OPEN_LIMIT = 128  # memory-mapped feature files kept open per process
-
-    def __init__(
-        self,
-        *,
-        episodes: Sequence[EpisodeFeatures],
-        spec: WindowSpec,
-        batch_size: int,
-        shuffle: bool,
-        seed: int = 0,
-        rank: int = 0,
-        world_size: int = 1,
-        use_variants: bool = False,
-    ) -> None:
-        self.episodes = list(episodes)
-        self.use_variants = use_variants
-        # The small per-step arrays live in RAM (L x J floats per episode); features stay on disk.
-        self._small = [
-            {n: e.load(n) for n in ("joints", "action", "camera_valid", "meta_ok", "images_ok")} for e in self.episodes
-        ]
-        self._open: OrderedDict[int, np.ndarray] = OrderedDict()
-        super().__init__(
-            windows_per_episode=[spec.n_windows(e.length) for e in self.episodes],
-            spec=spec,
-            batch_size=batch_size,
-            shuffle=shuffle,
-            seed=seed,
-            rank=rank,
-            world_size=world_size,
-        )
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_open"] = OrderedDict()  # memory maps are reopened in each worker
-        return state
-
-    def _features(self, e: int) -> np.ndarray:
-        if e in self._open:
-            self._open.move_to_end(e)
-        else:
-            try:
-                self._open[e] = self.episodes[e].load("features", mmap=True)  # (L, N, V, F) float16
-            except (OSError, ValueError) as error:
-                path = self.episodes[e].path / "features.npy"
-                raise DataError(
-                    f"{path}: the feature cache file is truncated or damaged ({error})",
-                    hint=f"delete {self.episodes[e].path} and train again: the entry is rebuilt",
-                ) from None
-            if len(self._open) > self._OPEN_LIMIT:
-                self._open.popitem(last=False)
-        return self._open[e]
-
-    def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
-        spec = self.spec
-        for seg in plan.segments:  # count corruption once: on the slot owning the step (see windows.py)
-            ep = self.episodes[seg.episode]
-            own_hi = ep.length - 1 if seg.t_stop == spec.n_windows(ep.length) else seg.t_stop - 1
-            for err in ep.errors:
-                if seg.t_start <= err["index"] <= own_hi:
-                    stats.missing_steps += err["kind"] in ("shard", "lost")
-                    stats.corrupt_shards += err["kind"] == "shard"
-                    stats.corrupt_samples += err["kind"] == "sample"
-                    if err["kind"] != "lost":
-                        stats.note(RuntimeError(err["message"]))
-        items = [(s.episode, t) for s in plan.segments for t in range(s.t_start, s.t_stop)]
-        order = rng.permutation(len(items)) if self.shuffle else range(len(items))
-        for j in order:
-            e, t = items[j]
-            small, L = self._small[e], self.episodes[e].length
-            obs_idx, act_idx = spec.obs_steps(t, L), spec.action_steps(t, L)
-            if not (
-                small["meta_ok"][obs_idx].all()
-                and small["images_ok"][obs_idx].all()
-                and small["meta_ok"][act_idx].all()
-            ):
-                stats.dropped_windows += 1
-                continue
-            feats = np.asarray(self._features(e)[obs_idx])  # (T_o, N, V, F)
-            V = feats.shape[2]
-            if self.use_variants and V > 1:
-                pick = rng.integers(1, V, size=feats.shape[:2])  # (T_o, N): one jittered copy each
-            else:
-                pick = np.zeros(feats.shape[:2], np.int64)
-            obs = np.take_along_axis(feats, pick[:, :, None, None], axis=2)[:, :, 0]  # (T_o, N, F)
-            yield Window(
-                episode=e,
-                t=t,
-                obs=obs,
-                camera_valid=small["camera_valid"][obs_idx],
-                joints=small["joints"][obs_idx],
-                action=small["action"][act_idx],
-            )
