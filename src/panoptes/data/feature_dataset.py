@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from panoptes.data.features import EpisodeFeatures
-from panoptes.data.plan import SlotPlan, WindowSpec
+from panoptes.data.plan import SlotPlan, WindowSpec, owned_steps
 from panoptes.data.windows import LoaderStats, PlannedWindows, Window
 from panoptes.errors import DataError
 
@@ -79,16 +79,12 @@ class FeatureWindows(PlannedWindows):
 
     def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
         spec = self.spec
-        for seg in plan.segments:  # count corruption once: on the slot owning the step (see windows.py)
+        for seg in plan.segments:  # count corruption once: on the slot owning the step
             ep = self.episodes[seg.episode]
-            own_hi = ep.length - 1 if seg.t_stop == spec.n_windows(ep.length) else seg.t_stop - 1
-            for err in ep.errors:
-                if seg.t_start <= err["index"] <= own_hi:
-                    stats.missing_steps += err["kind"] in ("shard", "lost")
-                    stats.corrupt_shards += err["kind"] == "shard"
-                    stats.corrupt_samples += err["kind"] == "sample"
-                    if err["kind"] != "lost":
-                        stats.note(RuntimeError(err["message"]))
+            own = owned_steps(seg, spec, ep.length)
+            for record in ep.errors:
+                if record["index"] in own:
+                    stats.recount(record)
         items = [(s.episode, t) for s in plan.segments for t in range(s.t_start, s.t_stop)]
         order = rng.permutation(len(items)) if self.shuffle else range(len(items))
         for j in order:

@@ -54,8 +54,8 @@ import torch
 from panoptes import threads
 from panoptes.config import FeaturePrecision
 from panoptes.cpu import has_amx_bf16
-from panoptes.data.reader import CorruptShardError, EpisodeSource, episode_sources, iter_step_chunks
-from panoptes.data.windows import LoaderStats
+from panoptes.data.corruption import CorruptionCounts
+from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.writer import atomic_write_text, read_manifest
 from panoptes.progress import Progress
 
@@ -145,7 +145,7 @@ class FeatureCache:
     built: list[str] = field(default_factory=list)  # episode ids computed by this call
     reused: list[str] = field(default_factory=list)
     removed: list[str] = field(default_factory=list)  # stale episode folders deleted
-    stats: LoaderStats = field(default_factory=LoaderStats)  # corruption met while building
+    stats: CorruptionCounts = field(default_factory=CorruptionCounts)  # corruption met while building
 
 
 def cache_key(encoder: CacheEncoder, settings: CacheSettings, root: Path) -> tuple[str, dict[str, Any]]:
@@ -278,7 +278,7 @@ def _build_episode(
     settings: CacheSettings,
     jitter: JitterFn | None,
     image_hw: tuple[int, int] | None,
-    stats: LoaderStats,
+    stats: CorruptionCounts,
 ) -> None:
     tmp = final.parent / f".building-{final.name}-{socket.gethostname()}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -302,7 +302,7 @@ def _compute_episode(
     settings: CacheSettings,
     jitter: JitterFn | None,
     image_hw: tuple[int, int] | None,
-    stats: LoaderStats,
+    stats: CorruptionCounts,
     seed: int,
 ) -> None:
     L, N, J = src.length, len(settings.cameras), src.n_joints
@@ -331,7 +331,7 @@ def _compute_episode(
             meta_ok[idx], images_ok[idx] = chunk.meta_ok, chunk.images_ok
             for i, err in enumerate(chunk.errors):
                 if err is not None:
-                    errors.append(_error_record(int(idx[i]), err, stats))
+                    errors.append(stats.count(int(idx[i]), err))
             good = [i for i in range(len(chunk)) if chunk.images[i] is not None]
             threads.govern()  # follow the other processes' load (cheap when not due)
             if good:
@@ -356,19 +356,6 @@ def _compute_episode(
         np.save(out / f"{name}.npy", arr)
     info = {"id": src.episode_id, "length": L, "n_variants": V, "cameras": list(settings.cameras), "errors": errors}
     (out / "episode.json").write_text(json.dumps(info))
-
-
-def _error_record(index: int, err: Exception, stats: LoaderStats) -> dict[str, Any]:
-    if isinstance(err, CorruptShardError):
-        kind = "shard" if index == err.first_missing else "lost"
-        stats.missing_steps += 1
-        stats.corrupt_shards += kind == "shard"
-    else:
-        kind = "sample"
-        stats.corrupt_samples += 1
-    if kind != "lost":
-        stats.note(err)
-    return {"index": index, "kind": kind, "message": str(err)}
 
 
 def _encode(

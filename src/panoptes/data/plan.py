@@ -92,6 +92,12 @@ class SlotPlan:
         return sum(self.batch_sizes)
 
 
+def owned_steps(seg: Segment, spec: WindowSpec, length: int) -> range:
+    """The steps whose corruption the slot holding ``seg`` counts: those its windows start on, plus the
+    tail past ``t_max`` when ``seg`` ends the episode. Over all slots, every step is owned exactly once."""
+    return range(seg.t_start, length if seg.t_stop == spec.n_windows(length) else seg.t_stop)
+
+
 def batches_per_rank(total_windows: int, world_size: int, batch_size: int) -> int:
     """The batch count every rank yields per epoch."""
     return math.ceil(math.ceil(total_windows / world_size) / batch_size)

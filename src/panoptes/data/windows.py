@@ -12,19 +12,20 @@ decoded once per epoch. Decoded frames held per worker: at most ``T_o x shuffle_
 decode_batch`` steps of ``N_cam x H x W x 3`` bytes (windows share their frames).
 
 Corrupt data (``data.skip_corrupt``): a window that needs an unusable step (for its observations: meta
-and images; for its actions: meta) is dropped, never padded over. Counts are per slot and attached to
-each batch under ``"_stats"``; ``WindowLoader`` sums them into ``.stats`` at the end of the epoch and
-logs them. Each corrupt step is counted once over all slots: by the slot whose windows start on it
-(the last segment of an episode also owns the tail steps past ``t_max``). Under DDP a slot short of
-windows fills its batches with usable windows of the episodes that follow its range (so those are
-seen twice; ``repeated_windows``) to keep every rank's batch count, and logs a warning.
+and images; for its actions: meta) is dropped, never padded over. Counts (``panoptes.data.corruption``,
+plus the windows dropped and repeated) are per slot and attached to each batch under ``"_stats"``;
+``WindowLoader`` sums them into ``.stats`` at the end of the epoch and logs them. Each corrupt step is
+counted once over all slots: by the slot whose windows start on it (the last segment of an episode also
+owns the tail steps past ``t_max``). Under DDP a slot short of windows fills its batches with usable
+windows of the episodes that follow its range (so those are seen twice; ``repeated_windows``) to keep
+every rank's batch count, and logs a warning.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from itertools import islice
 from typing import Any
 
@@ -32,12 +33,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from panoptes.data.plan import Segment, SlotPlan, WindowSpec, batches_per_rank, check_plan, plan_slot
-from panoptes.data.reader import CorruptSampleError, CorruptShardError, EpisodeSource, iter_step_chunks
+from panoptes.data.corruption import CorruptionCounts
+from panoptes.data.plan import Segment, SlotPlan, WindowSpec, batches_per_rank, check_plan, owned_steps, plan_slot
+from panoptes.data.reader import EpisodeSource, iter_step_chunks
 
 log = logging.getLogger(__name__)
-
-_MAX_EXAMPLES = 10
 
 
 @dataclass(slots=True)
@@ -51,35 +51,17 @@ class Window:
 
 
 @dataclass(kw_only=True)
-class LoaderStats:
-    """One epoch's counts (per slot in the workers, summed by WindowLoader)."""
+class LoaderStats(CorruptionCounts):
+    """One epoch's counts (per slot in the workers, summed by WindowLoader): the corrupt data met, and
+    what it did to the windows."""
 
     windows: int = 0  # windows yielded (repeats excluded)
     dropped_windows: int = 0  # windows that needed an unusable step
-    corrupt_samples: int = 0
-    corrupt_shards: int = 0  # truncated, short or out-of-order shards
-    missing_steps: int = 0  # steps lost to those shards
     repeated_windows: int = 0  # DDP: windows repeated to keep every rank's batch count
-    examples: list[str] = field(default_factory=list)  # the first few errors, with file and key
 
     @property
     def corrupt(self) -> bool:
-        return bool(self.corrupt_samples or self.corrupt_shards or self.dropped_windows)
-
-    def note(self, error: Exception) -> None:
-        if len(self.examples) < _MAX_EXAMPLES:
-            self.examples.append(str(error))
-
-    @classmethod
-    def total(cls, parts: Iterable[dict[str, Any]]) -> LoaderStats:
-        out = cls()
-        for p in parts:
-            for k, v in p.items():
-                if k == "examples":
-                    out.examples.extend(v[: _MAX_EXAMPLES - len(out.examples)])
-                elif hasattr(out, k):
-                    setattr(out, k, getattr(out, k) + v)
-        return out
+        return super().corrupt or bool(self.dropped_windows)
 
 
 def shuffle_buffer(items: Iterable[Any], size: int, rng: np.random.Generator) -> Iterator[Any]:
@@ -299,7 +281,7 @@ class ImageWindows(PlannedWindows):
         first_obs = max(0, seg.t_start - spec.T_o + 1)
         last_obs = seg.t_stop - 1
         last_needed = min(L - 1, seg.t_stop - 1 + spec.T_p - 1)
-        own_hi = L - 1 if seg.t_stop == spec.n_windows(L) else seg.t_stop - 1  # steps this slot counts
+        own = owned_steps(seg, spec, L)  # the steps whose corruption this slot counts
         steps: dict[int, _Step] = {}
         t = seg.t_start
         chunks = iter_step_chunks(
@@ -313,8 +295,8 @@ class ImageWindows(PlannedWindows):
         )
         for chunk in chunks:
             for i, idx in enumerate(chunk.indices.tolist()):
-                if seg.t_start <= idx <= own_hi and chunk.errors[i] is not None:
-                    self._count(chunk.errors[i], idx, stats)
+                if idx in own and chunk.errors[i] is not None:
+                    stats.count(idx, chunk.errors[i])
                 if idx >= first_obs:
                     steps[idx] = _Step(
                         meta_ok=bool(chunk.meta_ok[i]),
@@ -349,17 +331,6 @@ class ImageWindows(PlannedWindows):
             joints=np.stack([s.joints for s in obs]),
             action=np.stack([s.action for s in act]),
         )
-
-    @staticmethod
-    def _count(error: Exception, index: int, stats: LoaderStats) -> None:
-        if isinstance(error, CorruptShardError):
-            stats.missing_steps += 1
-            if index == error.first_missing:
-                stats.corrupt_shards += 1
-                stats.note(error)
-        elif isinstance(error, CorruptSampleError):
-            stats.corrupt_samples += 1
-            stats.note(error)
 
 
 class WindowLoader(DataLoader):
