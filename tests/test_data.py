@@ -34,9 +34,9 @@ from panoptes.data.statistics import NormalizerStats, compute_statistics
 from panoptes.data.synthetic import gradient_images, write_synthetic_dataset
 from panoptes.data.windows import ImageWindows, WindowLoader, WindowSpec, batches_per_rank, plan_slot
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
+from panoptes.interfaces import Frame
 from panoptes.robot import get_robot
 from panoptes.robot.kinematics import CameraKinematics
-from panoptes.runtime.interfaces import Frame
 
 NECK = ["head_front", "head_back", "head_left", "head_right"]  # the "neck" variant's cameras
 LENGTHS = [12, 9, 14, 11]  # episode 3 is val (val_every=4)

@@ -8,11 +8,7 @@ from pathlib import Path
 from panoptes.tools.imports import analyse, main
 
 # Upward imports still in the tree, each with the reason it stays for now. A new one fails the test.
-KNOWN_UPWARD = {
-    # runtime/interfaces.py (Frame, JointState, ...) belongs at the bottom of the house (issue 10, section 1)
-    "panoptes.data.schema -> panoptes.runtime.interfaces",
-    "panoptes.data.synthetic -> panoptes.runtime.interfaces",
-}
+KNOWN_UPWARD: set[str] = set()
 
 
 def test_the_house_has_no_cycles_and_no_new_upward_imports():

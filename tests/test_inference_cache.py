@@ -180,7 +180,7 @@ class _Stepper:
     """A clock, frame source and joint source whose frames change at every observation tick."""
 
     def __init__(self, policy: WholeBodyPolicy, clock=None) -> None:
-        from panoptes.runtime.interfaces import Frame, JointState
+        from panoptes.interfaces import Frame, JointState
 
         self._frame, self._state = Frame, JointState
         self.t = 0.0

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from panoptes.interfaces import Frame
 from panoptes.runtime.faults import FaultConfig, FaultyFrameSource
-from panoptes.runtime.interfaces import Frame
 
 
 class TickingSource:

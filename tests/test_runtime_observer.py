@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from panoptes.runtime.interfaces import Frame, JointState
+from panoptes.interfaces import Frame, JointState
 from panoptes.runtime.observer import ObservationAssembler
 
 

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from panoptes.runtime.interfaces import Frame, JointState
+from panoptes.interfaces import Frame, JointState
 from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkRunner, HoldPolicy, RunnerConfig, WallClock
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from panoptes.catalogue import tasks
-from panoptes.runtime.interfaces import FrameSource, JointSink, JointSource
+from panoptes.interfaces import FrameSource, JointSink, JointSource
 from panoptes.sim.backend import import_mujoco
 from panoptes.sim.env import SimConfig, SimRobot
 from panoptes.sim.mjcf import AppearanceKind, RobotAppearance

@@ -1,4 +1,4 @@
-"""panoptes-hw: the RoboPanoptes hardware behind panoptes' runtime interfaces.
+"""panoptes-hw: the RoboPanoptes hardware behind panoptes' robot interfaces (panoptes.interfaces).
 
 Dynamixel arms (``panoptes_hw.dynamixel``), UVC cameras in capture processes with shared memory
 (``panoptes_hw.cameras``), the real robot as a FrameSource/JointSource/JointSink

@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from panoptes.interfaces import Clock, Frame, FrameSource, JointState
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
-from panoptes.runtime.interfaces import Clock, Frame, FrameSource, JointState
 from panoptes_hw.cameras.rig import CameraRig
 from panoptes_hw.config import HardwareConfig
 from panoptes_hw.dynamixel.arm import DynamixelArm

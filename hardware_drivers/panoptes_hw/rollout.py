@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from panoptes.data.schema import StepRecord
-from panoptes.runtime.interfaces import Clock, Frame, FrameSource, JointSink, JointSource, JointState
+from panoptes.interfaces import Clock, Frame, FrameSource, JointSink, JointSource, JointState
 from panoptes_hw.config import RolloutConfig
 from panoptes_hw.episodes import EpisodeStream
 from panoptes_hw.robot import PanoptesRobot

@@ -25,7 +25,7 @@ import numpy as np
 
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
-from panoptes.runtime.interfaces import Clock, FrameSource
+from panoptes.interfaces import Clock, FrameSource
 from panoptes_hw.config import TeleopConfig
 from panoptes_hw.dynamixel.arm import DynamixelArm
 from panoptes_hw.dynamixel.bus import COMM_TX_FAIL

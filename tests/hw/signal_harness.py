@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from panoptes.data.writer import ShardWriter
+from panoptes.interfaces import Frame
 from panoptes.robot import get_robot
-from panoptes.runtime.interfaces import Frame
 from panoptes_hw import interrupts
 from panoptes_hw.clock import MonotonicClock
 from panoptes_hw.config import TeleopConfig

@@ -14,7 +14,7 @@ import pytest
 
 from panoptes.data.reader import validate_dataset
 from panoptes.data.writer import ShardWriter, read_manifest
-from panoptes.runtime.interfaces import FrameSource, JointSink, JointSource
+from panoptes.interfaces import FrameSource, JointSink, JointSource
 from panoptes_hw.cameras import CameraConfig, CameraRigConfig, FakeCameraConfig
 from panoptes_hw.clock import MonotonicClock
 from panoptes_hw.config import HardwareConfig, RolloutConfig

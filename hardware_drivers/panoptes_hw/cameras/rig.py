@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from panoptes.errors import UserError
-from panoptes.runtime.interfaces import Frame
+from panoptes.interfaces import Frame
 from panoptes_hw.cameras.capture import EXIT_OPEN_FAILED, CaptureSpec, CaptureStatus, capture_main
 from panoptes_hw.cameras.config import CameraRigConfig, CameraSourceKind, StartMethod
 from panoptes_hw.cameras.shm import FLAG_DARK, FrameStore, TornRead

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from panoptes.interfaces import Clock, JointState
 from panoptes.robot.description import RobotDescription
-from panoptes.runtime.interfaces import Clock, JointState
 from panoptes_hw import interrupts
 from panoptes_hw.dynamixel.bus import COMM_TX_FAIL, BusConfig, DynamixelBus
 from panoptes_hw.dynamixel.calibration import ArmCalibration

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from panoptes.runtime.interfaces import Frame
+from panoptes.interfaces import Frame
 
 SCHEMA_VERSION = 1
 META_FIELD = "meta.json"

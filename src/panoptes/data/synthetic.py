@@ -20,8 +20,8 @@ import numpy as np
 
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter, read_manifest
+from panoptes.interfaces import Frame
 from panoptes.robot.description import RobotDescription
-from panoptes.runtime.interfaces import Frame
 
 _N_WAVES = 3  # sinusoids per joint
 _AMPLITUDE = 0.6  # fraction of each joint's half-range the trajectory may use

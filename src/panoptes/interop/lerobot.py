@@ -23,8 +23,8 @@ import numpy as np
 from panoptes.data.reader import DatasetReport
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
+from panoptes.interfaces import Frame
 from panoptes.robot.description import RobotDescription
-from panoptes.runtime.interfaces import Frame
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000

@@ -33,11 +33,11 @@ import torch
 
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
+from panoptes.interfaces import Frame
 from panoptes.interop.zarr_zip import ZarrFormatError, ZarrZip
 from panoptes.policy.release import RELEASE_CAMERAS
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import CameraKinematics, rotation_from_6d
-from panoptes.runtime.interfaces import Frame
 
 RELEASE_HZ = 30.0  # teleop/run_env.py control_rate (formats.md §1.7)
 SERVO_OFFSET = math.pi  # model angle = servo angle - pi (formats.md §1.5)

@@ -1,5 +1,2 @@
-"""The policy runtime: typed records and the source/sink protocols robots implement."""
-
-from panoptes.runtime.interfaces import Clock, Frame, FrameSource, JointSink, JointSource, JointState
-
-__all__ = ["Clock", "Frame", "FrameSource", "JointSink", "JointSource", "JointState"]
+"""The policy runtime: the rollout loop (runner), the observation assembler (observer) and the fault
+injector (faults), written once against the robot protocols in ``panoptes.interfaces``."""

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from panoptes.runtime.interfaces import Frame, FrameSource
+from panoptes.interfaces import Frame, FrameSource
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from panoptes.runtime.interfaces import Clock, Frame, FrameSource, JointSource
+from panoptes.interfaces import Clock, Frame, FrameSource, JointSource
 
 
 @dataclass(frozen=True, kw_only=True)

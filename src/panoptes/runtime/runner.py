@@ -25,7 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from panoptes import threads
-from panoptes.runtime.interfaces import Clock, JointSink
+from panoptes.interfaces import Clock, JointSink
 from panoptes.runtime.observer import ObservationAssembler
 
 

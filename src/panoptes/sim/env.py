@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from panoptes.interfaces import Frame, JointState
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
-from panoptes.runtime.interfaces import Frame, JointState
 from panoptes.sim.backend import import_mujoco
 from panoptes.sim.mjcf import ActuatorParams, RobotAppearance
 from panoptes.sim.scene import SceneBuilder, SceneOptions

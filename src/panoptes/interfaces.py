@@ -2,6 +2,10 @@
 
 Observations cross the boundary as small typed records; the rollout loop, the fault injector and
 the observation assembler are written once against these protocols.
+
+The module sits at the bottom of the house (it imports only numpy): data records frames, the simulator
+and the hardware drivers produce them, the runtime consumes them, and none of those should have to
+import the runtime to name a ``Frame``.
 """
 
 from __future__ import annotations
