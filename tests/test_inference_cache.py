@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from panoptes.config import deep_merge, experiment_from_dict
+from panoptes.policy.inference import InferenceConfig, InferenceEngine, cpu_has_amx_bf16, use_bf16
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot import get_robot
-from panoptes.runtime.inference import InferenceConfig, InferenceEngine, cpu_has_amx_bf16, use_bf16
 from panoptes.runtime.runner import ChunkPolicy, predict_chunk
 
 ROBOT = get_robot("robopanoptes")
@@ -239,7 +239,7 @@ def test_asynchronous_runner_prefetches_on_the_inference_thread(policy):
 def test_prepared_bf16_encoder_folds_quickgelu_exactly_and_leaves_the_policy_alone():
     from panoptes.config import EncoderConfig
     from panoptes.encoders.base import build_encoder
-    from panoptes.runtime.inference import prepare_bf16_encoder
+    from panoptes.policy.inference import prepare_bf16_encoder
 
     torch.manual_seed(0)
     enc = build_encoder(EncoderConfig(name="clip-vit-b16", weights="random", input_size=32))  # 4 patches: fast

@@ -17,9 +17,9 @@ from panoptes.interop.release_checkpoint import (
     import_release_checkpoint,
     read_release_checkpoint,
 )
+from panoptes.policy.inference import InferenceConfig, InferenceEngine
 from panoptes.policy.release import RELEASE_CAMERAS, ReleasePolicy, lexicographic_camera_order
 from panoptes.robot import get_robot
-from panoptes.runtime.inference import InferenceConfig, InferenceEngine
 from panoptes.training.checkpoint import load_policy
 from release_fixtures import mujoco_camera_poses, release_state_dict, write_release_checkpoint
 from release_reference import ReleaseReference

@@ -264,7 +264,7 @@ def cmd_rollout(args) -> int:
     robot = _robot(cfg)
     if args.duration:
         cfg.rollout.max_duration_s = args.duration
-    from panoptes.runtime.inference import InferenceEngine
+    from panoptes.policy.inference import InferenceEngine
 
     loaded = load_policy(args.checkpoint, robot=robot)
     policy = InferenceEngine(loaded.policy)  # the same fast path as `panoptes sim eval` and `bench inference`

@@ -1,6 +1,6 @@
 """``panoptes bench inference``: raw frames to an action chunk.
 
-The engine (``panoptes.runtime.inference``: rolling feature cache, one encoder batch of the newest
+The engine (``panoptes.policy.inference``: rolling feature cache, one encoder batch of the newest
 step's cameras, bf16 autocast where it pays, optional torch.compile) against the naive path measured
 in the same run (``--baseline``): ``WholeBodyPolicy.predict_action`` on the raw frames, which
 re-encodes all T_o x N_cam images in fp32 at every call, with no cache (and, like all our inference,
@@ -61,7 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     import torch
 
-    from panoptes.runtime.inference import InferenceConfig, InferenceEngine
+    from panoptes.policy.inference import InferenceConfig, InferenceEngine
 
     cfg = bench_config(args.experiment, args.overrides, args.weights)
     policy, robot = build_policy(cfg)
@@ -318,7 +318,7 @@ def _memory_probe(
 ) -> dict[str, Any]:
     import torch
 
-    from panoptes.runtime.inference import InferenceConfig, InferenceEngine
+    from panoptes.policy.inference import InferenceConfig, InferenceEngine
 
     cfg = bench_config(experiment, overrides, weights)
     policy, robot = build_policy(cfg)

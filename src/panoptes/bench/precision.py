@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     import torch
 
-    from panoptes.runtime.inference import InferenceConfig, InferenceEngine
+    from panoptes.policy.inference import InferenceConfig, InferenceEngine
 
     if args.checkpoint:
         from panoptes.training.checkpoint import load_policy

@@ -167,7 +167,7 @@ def collection(cfg, args) -> list[dict[str, Any]]:
 
 
 def closed_loop(cfg, args) -> list[dict[str, Any]]:
-    from panoptes.runtime.inference import InferenceEngine
+    from panoptes.policy.inference import InferenceEngine
     from panoptes.sim.evaluate import EvalConfig, evaluate
 
     policy, _ = build_policy(cfg)

@@ -87,7 +87,7 @@ def resolve_policy(
         return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask", None
     if spec in (EXPERT, DO_NOTHING):
         return spec, cfg.variant or spec, cfg.blink_mode or "mask", None
-    from panoptes.runtime.inference import InferenceEngine
+    from panoptes.policy.inference import InferenceEngine
     from panoptes.training.checkpoint import load_policy
 
     loaded = load_policy(spec)

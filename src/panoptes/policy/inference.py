@@ -15,7 +15,7 @@ it does differently from ``WholeBodyPolicy.predict_action``:
   encoder, and for the decoder when it is at least ``BF16_DECODER_MIN_WIDTH`` wide. The sampling loop
   runs under ``no_grad`` rather than ``inference_mode``: autocast keeps its cast weights between the
   denoiser calls only outside inference mode.
-- **A faster denoiser on CPUs** (``runtime.denoiser.CachedKVDenoiser``): the cross-attention keys and
+- **A faster denoiser on CPUs** (``policy.denoiser.CachedKVDenoiser``): the cross-attention keys and
   values of the observation memory are projected once a chunk, not once a denoising step; and
   convolutional encoders run on channels-last tensors.
 - **torch.compile** of the encoder and/or the denoising step (``compile=("encoder", "denoiser")``), and **CUDA graphs** for the denoiser on a GPU
@@ -27,6 +27,9 @@ it does differently from ``WholeBodyPolicy.predict_action``:
 sampling loop (``WholeBodyPolicy.sample_actions``), and encoders give each image the same features
 whatever else is in its batch. Off the exact mode, fp32 differs by float rounding (about 1e-6) and
 bf16 by its own rounding; ``panoptes bench inference --baseline`` reports the largest action difference.
+
+It lives beside the policy, not in ``runtime``: it reads the policy's internals (its encoder, memory,
+step token and transformer), and the runner only sees its ``ChunkPolicy`` shape.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ import torch
 from torch import nn
 
 from panoptes.cpu import has_amx_bf16
-from panoptes.runtime.denoiser import CachedKVDenoiser
+from panoptes.policy.denoiser import CachedKVDenoiser
 
 
 class Precision(StrEnum):
