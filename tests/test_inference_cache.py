@@ -282,3 +282,50 @@ def test_step_token_keys_and_values_are_computed_once_per_ddim_step(policy):
     assert len(engine._kv._step_kv) == engine.num_inference_steps
     assert all(engine._kv._step_kv[k][0][0] is t for k, t in cached.items())  # reused, not recomputed
     torch.testing.assert_close(first, naive(policy, obs[1], seed=0), rtol=0, atol=1e-5)
+
+
+def test_decoder_layer_is_torchs_pre_norm_layer_and_its_cache_path_is_its_forward():
+    """``DecoderLayer`` (whose ``forward_cached`` the cached-K/V denoiser runs) is
+    ``nn.TransformerDecoderLayer(norm_first=True, gelu, batch_first)`` loaded with the same state_dict,
+    in eval mode and, without dropout, in training (gradients too); the step-token K/V joined in front of
+    the memory's is the layer on the joined memory."""
+    from panoptes.policy.transformer import DecoderLayer, cat_kv
+
+    torch.manual_seed(0)
+    d, heads, B, T, L = 32, 4, 3, 8, 9
+    ours = DecoderLayer(d, heads, 64, dropout=0.1)
+    ours.apply(lambda m: [torch.nn.init.normal_(p, std=0.3) for p in m.parameters(recurse=False)])
+    torch_layer = torch.nn.TransformerDecoderLayer(
+        d, heads, 64, dropout=0.1, activation="gelu", batch_first=True, norm_first=True
+    )
+    torch_layer.load_state_dict(ours.state_dict())  # the same keys, strict
+    x, memory = torch.randn(B, T, d), torch.randn(B, L, d)
+    mask = torch.zeros(B, L, dtype=torch.bool)
+    mask[0, 3:] = True
+    mask[2, 5] = True
+    ours.eval(), torch_layer.eval()
+    for m in (mask, None):
+        ref = torch_layer(x, memory, memory_key_padding_mask=m)
+        torch.testing.assert_close(ours(x, memory, m), ref, rtol=0, atol=1e-5)
+        torch.testing.assert_close(ours.forward_cached(x, ours.memory_kv(memory, m)), ref, rtol=0, atol=1e-5)
+    joined = cat_kv(ours.memory_kv(memory[:, :1]), ours.memory_kv(memory[:, 1:], mask[:, 1:]))
+    torch.testing.assert_close(ours.forward_cached(x, joined), ours(x, memory, mask), rtol=0, atol=1e-5)
+    bf16 = ours.in_projections(torch.bfloat16)  # cast once, as the denoiser does under autocast
+    with torch.autocast("cpu", torch.bfloat16):
+        got = ours.forward_cached(x, ours.memory_kv(memory, mask, bf16), bf16)
+    assert (got.float() - ours(x, memory, mask)).abs().max() < 0.05 * ours(x, memory, mask).abs().max()
+
+    for module in (ours, torch_layer):
+        module.train()
+        for sub in module.modules():
+            if isinstance(sub, torch.nn.Dropout):
+                sub.p = 0.0
+        module.self_attn.dropout = module.multihead_attn.dropout = 0.0
+    ref = torch_layer(x, memory, memory_key_padding_mask=mask)
+    got = ours(x, memory, mask)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-5)
+    ref.square().sum().backward()
+    got.square().sum().backward()
+    grads = dict(torch_layer.named_parameters())
+    for name, p in ours.named_parameters():
+        torch.testing.assert_close(p.grad, grads[name].grad, rtol=1e-4, atol=1e-5, msg=name)

@@ -30,7 +30,7 @@ to 2e-5 and the sampled actions, with the same noise, to 1e-4, through ``predict
 ``InferenceEngine`` (exact and cached-K/V paths); with panoptes' own pairing the tokens differ by 0.08.
 Not yet checked against a checkpoint written by the authors' code (none was reachable here).
 
-The decoder is panoptes' ``DiffusionTransformer`` (the same pre-norm GELU ``nn.TransformerDecoder``,
+The decoder is panoptes' ``DiffusionTransformer`` (the same pre-norm GELU decoder layers as ``nn.TransformerDecoder``,
 input embedding plus learned positions, final norm and head); the release's key names are mapped onto
 it by ``panoptes.interop.release_checkpoint``.
 """
