@@ -36,9 +36,9 @@ from panoptes.data.synthetic import gradient_images, write_synthetic_dataset
 from panoptes.data.validate import validate_dataset
 from panoptes.data.windows import ImageWindows, WindowLoader
 from panoptes.data.writer import MANIFEST, ShardWriter, read_manifest
+from panoptes.interfaces import Frame
 from panoptes.robot import get_robot
 from panoptes.robot.kinematics import CameraKinematics
-from panoptes.runtime.interfaces import Frame
 
 NECK = ["head_front", "head_back", "head_left", "head_right"]  # the "neck" variant's cameras
 LENGTHS = [12, 9, 14, 11]  # episode 3 is val (val_every=4)
