@@ -59,7 +59,8 @@ class ClosedLoopEval(Callback):
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         candidate = ckpt_dir / f"closed-loop-epoch{epoch}.ckpt"
         start = time.perf_counter()
-        trainer.save_checkpoint(candidate)  # every rank takes part; EMA weights and the panoptes entry
+        # every rank takes part; EMA weights and the panoptes entry
+        trainer.save_checkpoint(candidate, weights_only=False)
         saved = time.perf_counter()
         if not trainer.is_global_zero:
             return {}

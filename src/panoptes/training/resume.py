@@ -91,7 +91,7 @@ class SafePointCheckpoint(Checkpoint):
     def save(self, trainer) -> Path:
         path = self.dirpath / RESUME_CKPT
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        trainer.save_checkpoint(tmp)  # every rank calls it; the strategy writes on rank 0
+        trainer.save_checkpoint(tmp, weights_only=False)  # every rank calls it; the strategy writes on rank 0
         if trainer.is_global_zero:
             os.replace(tmp, path)  # never a half-written resume point
         self.last_saved = (path, trainer.global_step)
