@@ -217,9 +217,7 @@ def train(
     if (
         not checkpoint.exists()
     ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
-        trainer.save_checkpoint(
-            checkpoint, weights_only=False
-        )  # the full state; said, so Lightning does not log its default
+        trainer.save_checkpoint(checkpoint, weights_only=False)  # the full state (said: Lightning logs its default)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
     summary = {"checkpoint": str(checkpoint), "metrics": metrics, "steps": trainer.global_step, "seconds": seconds}
