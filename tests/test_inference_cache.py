@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from panoptes.config import deep_merge, experiment_from_dict
-from panoptes.policy.inference import InferenceConfig, InferenceEngine, cpu_has_amx_bf16, use_bf16
+from panoptes.cpu import has_amx_bf16
+from panoptes.policy.inference import InferenceConfig, InferenceEngine, use_bf16
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot import get_robot
 from panoptes.runtime.runner import ChunkPolicy, predict_chunk
@@ -161,7 +162,7 @@ def test_fast_path_stays_within_rounding_and_bf16_only_where_it_helps(policy):
     assert use_bf16("fp32", torch.device("cpu")) is False
     assert use_bf16("bf16", torch.device("cpu"), width=32) is True
     assert use_bf16("auto", torch.device("cuda"), width=32) is True
-    if cpu_has_amx_bf16():
+    if has_amx_bf16():
         assert use_bf16("auto", torch.device("cpu")) is True  # the encoder
         assert use_bf16("auto", torch.device("cpu"), width=256) is False  # a narrow decoder is faster in fp32
     obs = stream(policy, 2)[1]

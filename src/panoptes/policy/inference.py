@@ -96,9 +96,6 @@ class InferenceConfig:
             )
 
 
-cpu_has_amx_bf16 = has_amx_bf16  # the name the tests and benches import
-
-
 def use_bf16(precision: Precision | str, device: torch.device, width: int | None = None) -> bool:
     """Whether a part runs under bf16 autocast. ``auto``: on CUDA; on an AMX CPU for the encoder
     (``width=None``) and for decoders at least ``BF16_DECODER_MIN_WIDTH`` wide."""
@@ -107,7 +104,7 @@ def use_bf16(precision: Precision | str, device: torch.device, width: int | None
         return precision is Precision.BF16
     if device.type == "cuda":
         return True
-    if device.type != "cpu" or not cpu_has_amx_bf16():
+    if device.type != "cpu" or not has_amx_bf16():
         return False
     return width is None or width >= BF16_DECODER_MIN_WIDTH
 
