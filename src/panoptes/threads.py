@@ -199,8 +199,11 @@ def _children(pid: int) -> list[int]:
 
 
 def own_cpu_jiffies() -> int:
-    """CPU time (clock ticks, the unit of /proc/stat) of this process's threads and its live children."""
-    total = 0
+    """CPU time (clock ticks, the unit of /proc/stat) of this process's threads, its live children,
+    and the children it has reaped (so a worker that exits between two looks does not turn its CPU
+    time into another process's load)."""
+    t = os.times()
+    total = round((t.children_user + t.children_system) * os.sysconf("SC_CLK_TCK"))
     for pid in (os.getpid(), *_children(os.getpid())):
         try:
             with open(f"/proc/{pid}/stat") as f:
