@@ -3,9 +3,11 @@ ptys, the camera rig with its capture processes, the teleop session) drives the 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
+import pytest
 
 from panoptes.data.writer import ShardWriter, read_manifest
 from panoptes_hw.cameras import CameraConfig, CameraRig, CameraRigConfig
@@ -82,3 +84,60 @@ def test_teleop_records_the_expert_through_the_twin_and_faults_reach_the_stack(r
         assert twin.error is None and twin.stats.real_time_factor > 0.5
     manifest = read_manifest(tmp_path / "demos")
     assert manifest["n_episodes"] == 1 and manifest["episodes"][0]["length"] >= 12
+
+
+class HoldPolicy:
+    """A stand-in policy: holds the arm at home, and notes the camera masks it was given."""
+
+    camera_names = list(CAMERAS)
+    T_o, T_p, T_a = 2, 16, 8
+
+    def __init__(self) -> None:
+        self.valid: list[np.ndarray] = []
+
+    def predict_action(self, obs):
+        self.valid.append(np.asarray(obs["camera_valid"])[0, -1].copy())
+        time.sleep(0.02)
+        return np.zeros((1, self.T_p, 9))
+
+
+def test_each_rollout_gets_its_own_twin_episode_and_an_overheat_mid_rollout_stops_it(robot, sysfs, tmp_path):
+    from panoptes_hw.config import HardwareConfig, RolloutConfig
+    from panoptes_hw.dynamixel import ServoFaultError
+    from panoptes_hw.robot import PanoptesRobot
+    from panoptes_hw.rollout import run_rollout
+
+    cfg = TwinConfig(
+        task="sweep-easy", width=16, height=16, cameras=CAMERAS, camera_hz=10.0, expert_leader=False,
+        task_overrides={"episode_seconds": 1.0}, run_dir=str(tmp_path / "twin"),
+    )  # fmt: skip
+    with SimTwin(cfg) as twin:
+        run = tmp_path / "twin"
+        cams = tuple(CameraConfig(name=n, source="twin", device=str(run / "cameras.json"), width=16, height=16)
+                     for n in CAMERAS)  # fmt: skip
+        follower = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0, retries=8)
+        hw = HardwareConfig(
+            follower=follower.config, cameras=CameraRigConfig(devices=cams, max_age_s=0.5),
+            rollout=RolloutConfig(max_duration_s=1.6),
+        )  # fmt: skip
+        time.sleep(1.5)  # longer than an episode: without a rollout, none starts
+        assert twin.phase == "wait" and not twin.stats.scores
+        with PanoptesRobot(hw, robot, follower=follower) as real:
+            result = run_rollout(policy=HoldPolicy(), robot=real, config=hw.rollout, clock=MonotonicClock())
+            assert result.chunks >= 2
+            wait_for(lambda: len(twin.stats.scores) == 1, timeout_s=5.0)  # the rollout's episode
+            time.sleep(1.2)  # the torque is still on: no second episode starts for the same rollout
+            assert len(twin.stats.scores) == 1 and twin.phase == "homing"
+        # torque off at the end; the next rollout gets the next seed, and an overheat stops it
+        policy = HoldPolicy()
+        follower2 = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0, retries=8)
+        hw.rollout.max_duration_s = 20.0
+        with PanoptesRobot(hw, robot, follower=follower2) as real:
+            threading.Timer(1.0, twin.overheat, args=(3, 80.0)).start()
+            with pytest.raises(ServoFaultError, match=r"servo 3 \(joint3\): overheating"):
+                run_rollout(policy=policy, robot=real, config=hw.rollout, clock=MonotonicClock())
+        assert all(twin.follower.read_register(i, Reg.TORQUE_ENABLE) == 0 for i in range(9))
+        assert policy.valid and all(v.all() for v in policy.valid)  # the twin's cameras reached it
+        wait_for(lambda: len(twin.stats.scores) == 2, timeout_s=5.0)
+        assert [s["seed"] for s in twin.stats.scores] == [cfg.seed, cfg.seed + 1]
+        assert twin.error is None

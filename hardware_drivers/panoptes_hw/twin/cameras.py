@@ -93,18 +93,39 @@ class TwinCameraSource:
             raise OSError(f"camera {cam.name}: the twin's camera is dead")
         self.last_seq = -1
         self.timeout_s = 1.0
+        self._last_stamp: float | None = None
+        self._interval = 0.0  # seconds between the twin's frames, measured (EWMA)
+
+    # A V4L read sleeps in the kernel until the frame is there; polling the slot every 2 ms from 22
+    # capture processes instead cost 11,000 wake-ups a second on the 2 cores the twin shares. So the
+    # read sleeps until shortly before the next frame is due (the measured frame interval), then polls.
+    DOZE_FRACTION = 0.8
+    POLL_S = 0.002
 
     def read(self) -> tuple[bool, np.ndarray | None, float]:
-        deadline = time.monotonic() + self.timeout_s
+        now = time.monotonic()
+        deadline = now + self.timeout_s
+        if self._last_stamp is not None and self._interval > 0:
+            wake = self._last_stamp + self.DOZE_FRACTION * self._interval
+            if now < wake:
+                time.sleep(min(wake, deadline) - now)
         while time.monotonic() < deadline:
             if self.slot.get(DEAD):
                 return False, None, time.monotonic()
             frame = self.slot.read()
             if frame is not None and frame.seq != self.last_seq:
                 self.last_seq = frame.seq
+                self._note_interval(frame.timestamp)
                 return True, np.ascontiguousarray(frame.image[:, :, ::-1]), frame.timestamp
-            time.sleep(0.002)
+            time.sleep(self.POLL_S)
         return False, None, time.monotonic()
+
+    def _note_interval(self, stamp: float) -> None:
+        if self._last_stamp is not None:
+            dt = stamp - self._last_stamp
+            if 0 < dt < self.timeout_s:  # a stall is not the frame rate
+                self._interval = dt if self._interval <= 0 else 0.8 * self._interval + 0.2 * dt
+        self._last_stamp = stamp
 
     def close(self) -> None:
         self.store.close()

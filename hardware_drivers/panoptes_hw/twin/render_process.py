@@ -17,6 +17,12 @@ STOP, REQUEST, SEED, STAMP, QPOS = 0, 1, 2, 3, 4
 
 
 def render_main(task: str, overrides: dict, sim: dict, cameras: list[str], block: str, meta: str, owner: int) -> None:
+    import os
+
+    # Mesa's llvmpipe starts a rasteriser thread per core; at 96x96 they add CPU without speed, and
+    # on a loaded 2-core machine they compete with the rollout they feed (22 cameras, measured with
+    # the twin running beside: 104 ms of CPU per frame set with the default, 78 ms with one thread).
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     from panoptes.sim.env import SimConfig, SimRobot
     from panoptes.sim.tasks import get_task
     from panoptes_hw.cameras.capture import process_alive

@@ -9,8 +9,10 @@ emulated servo chains and the twin cameras.
 - Leader chain: torque-off servos held "by hand" along the task's scripted expert, which reads the
   simulated scene as it acts, so ``panoptes teleop record`` records expert demonstrations.
 - Cameras: rendered every ``1 / camera_hz`` s into the twin's shared memory (``twin/cameras.py``).
-- Episodes: ``task.episode_seconds`` of simulated time from a seed; at the end the score (the
-  task's ``score``, as ``panoptes sim eval`` reports it) is logged and kept, and the next seed starts.
+- Episodes: ``task.episode_seconds`` of simulated time from a seed, starting when the follower
+  holds torque at home (without the expert leader: the first time it does after its torque was off,
+  so each rollout gets one episode); at the end the score (the task's ``score``, as ``panoptes sim
+  eval`` reports it) is logged and kept, and the next seed waits for the follower.
 
 The run directory holds ``follower`` and ``leader`` (links to the two ptys) and ``cameras.json``:
 ``configs/twin.yaml`` points the unchanged ``teleop`` and ``rollout`` commands at them.
@@ -120,6 +122,10 @@ class SimTwin:
         self.episode = 0
         self.error: BaseException | None = None
         self.phase = "wait"  # wait -> episode -> homing -> (next seed) episode ...
+        # Without the expert leader (rollouts), an episode starts only after the follower's torque
+        # has been off since the last one: each rollout (torque on, slowly home, then the policy)
+        # gets an episode of its own, and a rollout that never connects gets none.
+        self._armed = True
 
     # ---- ticks <-> radians (identity calibration: configs/calibration/emulated_identity*.json) ----
     def to_ticks(self, radians: np.ndarray) -> np.ndarray:
@@ -296,10 +302,13 @@ class SimTwin:
             self.done.set()  # the simulation goes on (the arm holds) until stop()
 
     def _follower_ready(self) -> bool:
-        """The follower holds torque and the simulated arm is at home: an episode may start."""
+        """The follower holds torque and the simulated arm is at home: an episode may start. Without
+        the expert leader, also only once the torque has been off since the last episode."""
         with self.follower._lock:
             on = all(s.torque_on for s in self.follower._servos)
-        return on and float(np.abs(self._q).max()) < HOME_TOLERANCE
+        if not on:
+            self._armed = True
+        return on and float(np.abs(self._q).max()) < HOME_TOLERANCE and (self.config.expert_leader or self._armed)
 
     def _run(self) -> None:
         """Phases: WAIT (the leader at home until the follower holds torque at home), EPISODE (the
@@ -331,9 +340,9 @@ class SimTwin:
                         self.seed += 1
                 else:
                     self.leader.set_hand_positions(self.to_ticks(home))
-                    if self._follower_ready() or not self.config.expert_leader:
+                    if self._follower_ready():
                         self._reset(self.seed)
-                        self.phase = "episode"
+                        self.phase, self._armed = "episode", False
                 self.stats.ticks += 1
                 self.stats.sim_s += period
                 if self.stats.ticks % frame_every == 0:
