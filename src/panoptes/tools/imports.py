@@ -24,11 +24,11 @@ PACKAGE = "panoptes"
 
 # Bottom first. A room not listed here is reported as unplaced (add it where it belongs).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("__version__", "errors", "signals", "threads", "progress", "processes", "cpu", "interfaces"),
+    ("__version__", "errors", "signals", "threads", "progress", "processes", "cpu", "interfaces", "keys"),
     ("registry", "catalogue", "config", "tools"),
     ("robot", "observations"),
     ("data",),
-    ("encoders", "pose"),
+    ("encoders", "pose"),  # not a key: room names
     ("policy",),
     ("runtime",),
     ("viz",),
