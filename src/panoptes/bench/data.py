@@ -25,6 +25,7 @@ from typing import Any
 
 from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
 from panoptes.bench.workloads import bench_config, config_summary
+from panoptes.keys import ACTION
 
 TARGET_FRACTION = 0.8  # issue 5: the loader reaches >= 80 % of the raw decode loop's rate
 
@@ -125,7 +126,7 @@ def _loader(cfg, root: Path, batch: int, num_workers: int):
 
 
 def loader_epoch(loader) -> int:
-    return sum(int(batch["action"].shape[0]) for batch in loader)
+    return sum(int(batch[ACTION].shape[0]) for batch in loader)
 
 
 def throughput(cfg, args, root: Path, workers: list[int]) -> list[dict[str, Any]]:

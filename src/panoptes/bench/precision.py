@@ -17,6 +17,7 @@ import numpy as np
 
 from panoptes.bench.common import Figure, emit, log
 from panoptes.bench.workloads import ObservationStream, bench_config, build_policy, config_summary
+from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,9 +95,9 @@ def _recorded(policy, root: str, n: int) -> list[dict[str, np.ndarray]]:
             continue
         out.append(
             {
-                "images": np.stack([s[0] for s in window])[None],
-                "joints": np.stack([s[1] for s in window])[None],
-                "camera_valid": np.stack([s[2] for s in window])[None],
+                IMAGES: np.stack([s[0] for s in window])[None],
+                JOINTS: np.stack([s[1] for s in window])[None],
+                CAMERA_VALID: np.stack([s[2] for s in window])[None],
             }
         )
     if not out:

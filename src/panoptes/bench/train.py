@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             "overrides": list(args.overrides),
             "weights": args.weights,
             "data": str(data),
-            "cache_dir": str(Path(tmp) / "features"),
+            "cache_dir": str(Path(tmp) / "features"),  # not a key: a folder name
             "batch": batch,
             "steps": steps,
             "num_workers": args.num_workers,

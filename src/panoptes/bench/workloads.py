@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from panoptes.config import ExperimentConfig, load_experiment
+from panoptes.keys import ACTION, CAMERA_VALID, IMAGES, JOINTS, POSE, RuntimeObservation, StatsDict
 from panoptes.robot.description import RobotDescription
 
 
@@ -24,13 +25,13 @@ def bench_config(
     return cfg
 
 
-def stand_in_stats(robot: RobotDescription) -> dict[str, dict[str, list[float]]]:
+def stand_in_stats(robot: RobotDescription) -> StatsDict:
     """Normaliser statistics from the joint limits (the values do not change any timing)."""
     lo, hi = robot.joint_limits[:, 0].tolist(), robot.joint_limits[:, 1].tolist()
     return {
-        "joints": {"min": lo, "max": hi},
-        "action": {"min": lo, "max": hi},
-        "pose": {"min": [-0.6, -0.6, -0.1, -1, -1, -1, -1, -1, -1], "max": [0.6, 0.6, 0.6, 1, 1, 1, 1, 1, 1]},
+        JOINTS: {"min": lo, "max": hi},
+        ACTION: {"min": lo, "max": hi},
+        POSE: {"min": [-0.6, -0.6, -0.1, -1, -1, -1, -1, -1, -1], "max": [0.6, 0.6, 0.6, 1, 1, 1, 1, 1, 1]},
     }
 
 
@@ -68,12 +69,12 @@ class ObservationStream:
         self.joints = [rng.uniform(lo / 2, hi / 2, size=(B, robot.n_joints)).astype(np.float32) for _ in range(n_steps)]
         self.B, self.N = B, n_cameras
 
-    def obs(self, k: int) -> dict[str, np.ndarray]:
+    def obs(self, k: int) -> RuntimeObservation:
         idx = [max(0, j) for j in range(k - self.T_o + 1, k + 1)]
         return {
-            "images": np.stack([self.frames[j] for j in idx], axis=1),  # (B, T_o, N, H, W, 3)
-            "camera_valid": np.ones((self.B, self.T_o, self.N), bool),
-            "joints": np.stack([self.joints[j] for j in idx], axis=1),  # (B, T_o, J)
+            IMAGES: np.stack([self.frames[j] for j in idx], axis=1),  # (B, T_o, N, H, W, 3)
+            CAMERA_VALID: np.ones((self.B, self.T_o, self.N), bool),
+            JOINTS: np.stack([self.joints[j] for j in idx], axis=1),  # (B, T_o, J)
         }
 
 

@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         for i, name in enumerate(cameras)
     ]
     if args.json:
+        # not a key: CLI output
         print(json.dumps({"robot": robot.name, "joints": q, "frame": "base", "cameras": rows}, indent=1))
     else:
         for r in rows:

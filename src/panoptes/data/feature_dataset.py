@@ -17,13 +17,14 @@ from panoptes.data.features import EpisodeFeatures
 from panoptes.data.plan import SlotPlan, WindowSpec, owned_steps
 from panoptes.data.windows import LoaderStats, PlannedWindows, Window
 from panoptes.errors import DataError
+from panoptes.keys import ACTION, CACHED_STEP_ARRAYS, CAMERA_VALID, FEATURES, IMAGES_OK, JOINTS, META_OK, CachedSteps
 
 
 class FeatureWindows(PlannedWindows):
     """Windows of cached features, read from memory-mapped episode files (random access, so a slot's
     windows are fully permuted instead of going through a shuffle buffer)."""
 
-    obs_key = "features"
+    obs_key = FEATURES
     stream_shuffle = False
     _OPEN_LIMIT = 128  # memory-mapped feature files kept open per process
 
@@ -42,9 +43,7 @@ class FeatureWindows(PlannedWindows):
         self.episodes = list(episodes)
         self.use_variants = use_variants
         # The small per-step arrays live in RAM (L x J floats per episode); features stay on disk.
-        self._small = [
-            {n: e.load(n) for n in ("joints", "action", "camera_valid", "meta_ok", "images_ok")} for e in self.episodes
-        ]
+        self._small: list[CachedSteps] = [{n: e.load(n) for n in CACHED_STEP_ARRAYS} for e in self.episodes]
         self._open: OrderedDict[int, np.ndarray] = OrderedDict()
         super().__init__(
             windows_per_episode=[spec.n_windows(e.length) for e in self.episodes],
@@ -66,9 +65,9 @@ class FeatureWindows(PlannedWindows):
             self._open.move_to_end(e)
         else:
             try:
-                self._open[e] = self.episodes[e].load("features", mmap=True)  # (L, N, V, F) float16
+                self._open[e] = self.episodes[e].load(FEATURES, mmap=True)  # (L, N, V, F) float16
             except (OSError, ValueError) as error:
-                path = self.episodes[e].path / "features.npy"
+                path = self.episodes[e].path / f"{FEATURES}.npy"
                 raise DataError(
                     f"{path}: the feature cache file is truncated or damaged ({error})",
                     hint=f"delete {self.episodes[e].path} and train again: the entry is rebuilt",
@@ -92,9 +91,7 @@ class FeatureWindows(PlannedWindows):
             small, L = self._small[e], self.episodes[e].length
             obs_idx, act_idx = spec.obs_steps(t, L), spec.action_steps(t, L)
             if not (
-                small["meta_ok"][obs_idx].all()
-                and small["images_ok"][obs_idx].all()
-                and small["meta_ok"][act_idx].all()
+                small[META_OK][obs_idx].all() and small[IMAGES_OK][obs_idx].all() and small[META_OK][act_idx].all()
             ):
                 stats.dropped_windows += 1
                 continue
@@ -109,7 +106,7 @@ class FeatureWindows(PlannedWindows):
                 episode=e,
                 t=t,
                 obs=obs,
-                camera_valid=small["camera_valid"][obs_idx],
-                joints=small["joints"][obs_idx],
-                action=small["action"][act_idx],
+                camera_valid=small[CAMERA_VALID][obs_idx],
+                joints=small[JOINTS][obs_idx],
+                action=small[ACTION][act_idx],
             )

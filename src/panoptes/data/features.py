@@ -57,11 +57,13 @@ from panoptes.cpu import has_amx_bf16
 from panoptes.data.corruption import CorruptionCounts
 from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.writer import atomic_write_text, read_manifest
+from panoptes.keys import CACHED_STEP_ARRAYS, FEATURES
 from panoptes.progress import Progress
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
+CACHE_FOLDER = "features"  # not a key: the default cache folder inside the dataset
 _FP16_MAX = float(np.finfo(np.float16).max)
 
 JitterFn = Callable[[torch.Tensor, torch.Generator], torch.Tensor]  # (M, 3, S, S) [0, 1] -> same, own draw per image
@@ -184,7 +186,7 @@ def build_feature_cache(
     if settings.jitter_variants and jitter is None:
         raise ValueError("jitter_variants > 0 needs a jitter function")
     key, payload = cache_key(encoder, settings, root)
-    cfg_dir = Path(cache_dir if cache_dir is not None else root / "features") / key
+    cfg_dir = Path(cache_dir if cache_dir is not None else root / CACHE_FOLDER) / key
     cfg_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(cfg_dir / "cache.json", json.dumps(payload, indent=1, sort_keys=True, default=str))
     cache = FeatureCache(path=cfg_dir, key=key, payload=payload, episodes=[])
@@ -310,7 +312,7 @@ def _compute_episode(
     F = int(encoder.spec.feature_dim)
     params = list(encoder.parameters())
     device = params[0].device if params else torch.device("cpu")
-    features = np.lib.format.open_memmap(out / "features.npy", mode="w+", dtype=np.float16, shape=(L, N, V, F))
+    features = np.lib.format.open_memmap(out / f"{FEATURES}.npy", mode="w+", dtype=np.float16, shape=(L, N, V, F))
     joints, action = np.zeros((L, J), np.float32), np.zeros((L, J), np.float32)
     valid = np.zeros((L, N), bool)
     meta_ok, images_ok = np.zeros(L, bool), np.zeros(L, bool)
@@ -346,13 +348,7 @@ def _compute_episode(
     finally:
         encoder.train(was_training)
         del features
-    for name, arr in (
-        ("joints", joints),
-        ("action", action),
-        ("camera_valid", valid),
-        ("meta_ok", meta_ok),
-        ("images_ok", images_ok),
-    ):
+    for name, arr in zip(CACHED_STEP_ARRAYS, (joints, action, valid, meta_ok, images_ok), strict=True):
         np.save(out / f"{name}.npy", arr)
     info = {"id": src.episode_id, "length": L, "n_variants": V, "cameras": list(settings.cameras), "errors": errors}
     (out / "episode.json").write_text(json.dumps(info))

@@ -29,6 +29,7 @@ import numpy as np
 from panoptes.data.schema import META_FIELD, image_field, sample_key
 from panoptes.data.writer import read_manifest
 from panoptes.errors import UserError
+from panoptes.keys import ACTION, CAM_VALID, JOINTS, META_EPISODE, META_INDEX, META_TIMESTAMP
 
 _FIX = (
     "re-record the episode, or delete its shard and sidecar ({sidecar}) and let the writer rebuild the "
@@ -145,14 +146,14 @@ def _parse_sample(
         if META_FIELD not in fields:
             raise ValueError(f"no {META_FIELD} field (fields: {sorted(fields)})")
         meta = json.loads(fields[META_FIELD])
-        if meta.get("index") != index or meta.get("episode") != src.episode_id:
+        if meta.get(META_INDEX) != index or meta.get(META_EPISODE) != src.episode_id:
             raise ValueError(
-                f"meta names step {meta.get('episode')!r}/{meta.get('index')!r}, expected {src.episode_id!r}/{index}"
+                f"meta names step {meta.get(META_EPISODE)!r}/{meta.get(META_INDEX)!r}, expected {src.episode_id!r}/{index}"
             )
-        for name, n in (("joints", src.n_joints), ("action", src.n_joints), ("cam_valid", len(src.recorded_cameras))):
+        for name, n in ((JOINTS, src.n_joints), (ACTION, src.n_joints), (CAM_VALID, len(src.recorded_cameras))):
             if not isinstance(meta.get(name), list) or len(meta[name]) != n:
                 raise ValueError(f"meta {name!r} must hold {n} values, got {meta.get(name)!r}")
-        if not (np.isfinite(meta["joints"]).all() and np.isfinite(meta["action"]).all()):
+        if not (np.isfinite(meta[JOINTS]).all() and np.isfinite(meta[ACTION]).all()):
             raise ValueError("joints or action hold NaN/inf")
         raw.meta = meta
         missing = [c for c in cameras if image_field(c) not in fields]
@@ -332,9 +333,9 @@ def _make_chunk(
     for i, raw in enumerate(batch):
         if raw.meta is not None:
             chunk.meta_ok[i] = True
-            chunk.joints[i], chunk.action[i] = raw.meta["joints"], raw.meta["action"]
-            chunk.camera_valid[i] = np.asarray(raw.meta["cam_valid"], bool)[col]
-            chunk.timestamp[i] = float(raw.meta.get("timestamp", math.nan))
+            chunk.joints[i], chunk.action[i] = raw.meta[JOINTS], raw.meta[ACTION]
+            chunk.camera_valid[i] = np.asarray(raw.meta[CAM_VALID], bool)[col]
+            chunk.timestamp[i] = float(raw.meta.get(META_TIMESTAMP, math.nan))
         error = raw.error
         if error is None and (decode is None or decode(raw.index)):
             try:

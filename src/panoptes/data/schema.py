@@ -7,6 +7,8 @@ consumer. On disk, one webdataset sample per time step::
     <key>.meta.json      {"episode", "index", "timestamp", "joints", "action",
                           "cam_timestamp": [...], "cam_valid": [...]}   (cameras in manifest order)
 
+The meta fields are ``panoptes.keys.StepMeta`` (names: ``panoptes.keys``).
+
 ``key`` is ``<episode_id>_<index:06d>``.
 """
 

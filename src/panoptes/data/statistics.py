@@ -23,6 +23,7 @@ import torch
 
 from panoptes.data.writer import read_manifest
 from panoptes.errors import DataError
+from panoptes.keys import ACTION, JOINTS, POSE, STATS_KEYS, StatsDict
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import POSE_DIM, CameraKinematics
 
@@ -64,14 +65,14 @@ class NormalizerStats:
     pose: Range
 
     def ranges(self) -> dict[str, Range]:
-        return {"joints": self.joints, "action": self.action, "pose": self.pose}
+        return {JOINTS: self.joints, ACTION: self.action, POSE: self.pose}
 
-    def to_dict(self) -> dict[str, dict[str, list[float]]]:
+    def to_dict(self) -> StatsDict:
         return {key: r.to_dict() for key, r in self.ranges().items()}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> NormalizerStats:
-        keys = ("joints", "action", "pose")
+        keys = STATS_KEYS
         if not isinstance(data, Mapping) or set(data) != set(keys):
             got = sorted(data) if isinstance(data, Mapping) else type(data).__name__
             raise ValueError(f"normaliser statistics need exactly {list(keys)}, each with 'min' and 'max'; got {got}")
@@ -105,7 +106,7 @@ def compute_statistics(root: str | os.PathLike, robot: RobotDescription, cameras
             f"{ {k: len(v) for k, v in manifest['splits'].items()} }); record more episodes"
         )
     ranges: dict[str, Range] = {}
-    for name in ("joints", "action"):
+    for name in (JOINTS, ACTION):
         ranges[name] = Range(
             min=tuple(np.min([e[f"{name}_min"] for e in train], axis=0).tolist()),
             max=tuple(np.max([e[f"{name}_max"] for e in train], axis=0).tolist()),
@@ -124,7 +125,7 @@ def sidecar_joints(root: Path, entry: dict[str, Any], n_joints: int) -> np.ndarr
     """(L, J) float64 follower joints of one episode, from its sidecar."""
     path = root / f"{entry['id']}.json"
     try:
-        q = np.asarray(json.loads(path.read_text())["joints"], dtype=np.float64)
+        q = np.asarray(json.loads(path.read_text())[JOINTS], dtype=np.float64)
     except (OSError, ValueError, KeyError) as e:
         raise DataError(f"{path}: cannot read the episode's joints ({e}); run validate_dataset({str(root)!r})") from e
     if q.shape != (entry["length"], n_joints):

@@ -25,6 +25,7 @@ from panoptes.data.reader import (
 )
 from panoptes.data.schema import META_FIELD, image_field
 from panoptes.data.writer import MANIFEST, EpisodeEntry, build_manifest, read_manifest
+from panoptes.keys import ACTION, CAM_TIMESTAMP, JOINTS, SIDECAR_ENTRY
 from panoptes.robot.description import RobotDescription
 
 
@@ -132,9 +133,9 @@ def _validate_episode(
     sidecar_joints = None
     try:
         sidecar = json.loads(sidecar_path.read_text())
-        if sidecar.get("entry") != entry:
+        if sidecar.get(SIDECAR_ENTRY) != entry:
             report.add(sidecar_path, None, "sidecar entry differs from the manifest's")
-        sidecar_joints = np.asarray(sidecar["joints"], dtype=np.float64)
+        sidecar_joints = np.asarray(sidecar[JOINTS], dtype=np.float64)
         if sidecar_joints.shape != (src.length, src.n_joints):
             report.add(
                 sidecar_path, None, f"joints have shape {sidecar_joints.shape}, expected {(src.length, src.n_joints)}"
@@ -158,13 +159,13 @@ def _validate_episode(
                 raw.key,
                 f"unexpected field(s) {extra}; the manifest's cameras are {list(src.recorded_cameras)}",
             )
-        joints.append(raw.meta["joints"])
-        actions.append(raw.meta["action"])
-        if len(raw.meta["cam_timestamp"]) != len(src.recorded_cameras):
+        joints.append(raw.meta[JOINTS])
+        actions.append(raw.meta[ACTION])
+        if len(raw.meta[CAM_TIMESTAMP]) != len(src.recorded_cameras):
             report.add(
                 src.path,
                 raw.key,
-                f"cam_timestamp holds {len(raw.meta['cam_timestamp'])} values, expected {len(src.recorded_cameras)}",
+                f"cam_timestamp holds {len(raw.meta[CAM_TIMESTAMP])} values, expected {len(src.recorded_cameras)}",
             )
         if decode:
             for c, data in raw.jpegs.items():
@@ -180,6 +181,6 @@ def _validate_episode(
     j, a = np.asarray(joints), np.asarray(actions)
     if sidecar_joints is not None and not np.allclose(j, sidecar_joints, atol=1e-9):
         report.add(src.path, None, f"joints differ from the sidecar {sidecar_path.name}")
-    for name, x in (("joints", j), ("action", a)):
+    for name, x in ((JOINTS, j), (ACTION, a)):
         if not (np.allclose(x.min(0), entry[f"{name}_min"]) and np.allclose(x.max(0), entry[f"{name}_max"])):
             report.add(src.path, None, f"{name} min/max differ from the manifest entry")

@@ -13,7 +13,7 @@ decode_batch`` steps of ``N_cam x H x W x 3`` bytes (windows share their frames)
 
 Corrupt data (``data.skip_corrupt``): a window that needs an unusable step (for its observations: meta
 and images; for its actions: meta) is dropped, never padded over. Counts (``panoptes.data.corruption``,
-plus the windows dropped and repeated) are per slot and attached to each batch under ``"_stats"``;
+plus the windows dropped and repeated) are per slot and attached to each batch under ``LOADER_STATS``;
 ``WindowLoader`` sums them into ``.stats`` at the end of the epoch and logs them. Each corrupt step is
 counted once over all slots: by the slot whose windows start on it (the last segment of an episode also
 owns the tail steps past ``t_max``). Under DDP a slot short of windows fills its batches with usable
@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from panoptes.data.corruption import CorruptionCounts
 from panoptes.data.plan import Segment, SlotPlan, WindowSpec, batches_per_rank, check_plan, owned_steps, plan_slot
 from panoptes.data.reader import EpisodeSource, iter_step_chunks
+from panoptes.keys import ACTION, CAMERA_VALID, EPISODE, IMAGES, JOINTS, LOADER_STATS, Batch, T
 
 log = logging.getLogger(__name__)
 
@@ -82,11 +83,12 @@ class PlannedWindows(IterableDataset):
     """Base of the window datasets: plans the epoch per (rank, worker) slot, batches and collates.
 
     Subclasses implement ``slot_windows(plan, rng, stats)``, yielding the plan's windows. Yields dicts
-    ``{obs_key, camera_valid, joints, action, episode, t, _stats}`` (contracts.md plus the window
-    identity: ``episode`` indexes the dataset's episodes, ``t`` the window's step).
+    ``{obs_key, camera_valid, joints, action, episode, t, _stats}``: a ``panoptes.keys.ImageBatch`` or
+    ``FeatureBatch`` (contracts.md plus the window identity: ``episode`` indexes the dataset's episodes,
+    ``t`` the window's step) with the slot's counts under ``LOADER_STATS``.
     """
 
-    obs_key = "images"
+    obs_key = IMAGES
     stream_shuffle = True  # windows arrive in episode order: mix them in a shuffle buffer
 
     def __init__(
@@ -215,12 +217,12 @@ class PlannedWindows(IterableDataset):
                 obs[b, i] = w.obs[i]
         return {
             self.obs_key: obs_t,
-            "camera_valid": torch.from_numpy(np.stack([w.camera_valid for w in batch]).astype(bool)),  # (B, T_o, N_cam)
-            "joints": torch.from_numpy(np.stack([w.joints for w in batch]).astype(np.float32)),  # (B, T_o, J)
-            "action": torch.from_numpy(np.stack([w.action for w in batch]).astype(np.float32)),  # (B, T_p, J)
-            "episode": torch.tensor([w.episode for w in batch], dtype=torch.int64),  # (B,)
-            "t": torch.tensor([w.t for w in batch], dtype=torch.int64),  # (B,)
-            "_stats": {"slot": (plan.rank, plan.worker), **asdict(stats)},
+            CAMERA_VALID: torch.from_numpy(np.stack([w.camera_valid for w in batch]).astype(bool)),  # (B, T_o, N_cam)
+            JOINTS: torch.from_numpy(np.stack([w.joints for w in batch]).astype(np.float32)),  # (B, T_o, J)
+            ACTION: torch.from_numpy(np.stack([w.action for w in batch]).astype(np.float32)),  # (B, T_p, J)
+            EPISODE: torch.tensor([w.episode for w in batch], dtype=torch.int64),  # (B,)
+            T: torch.tensor([w.t for w in batch], dtype=torch.int64),  # (B,)
+            LOADER_STATS: {"slot": (plan.rank, plan.worker), **asdict(stats)},
         }
 
 
@@ -237,7 +239,7 @@ class _Step:
 class ImageWindows(PlannedWindows):
     """Windows of decoded images, streamed from the shards (one shard = one episode)."""
 
-    obs_key = "images"
+    obs_key = IMAGES
 
     def __init__(
         self,
@@ -368,7 +370,7 @@ class WindowLoader(DataLoader):
     def set_epoch(self, epoch: int) -> None:
         self._next_epoch = int(epoch)
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[Batch]:
         if self._next_epoch is not None:
             epoch = self._next_epoch
         elif self._epoch_fn is not None:
@@ -393,11 +395,11 @@ class WindowLoader(DataLoader):
         if state:
             self._resume_at = (int(state["epoch"]), int(state["batches_done"]))
 
-    def _batches(self, it: Iterator[dict[str, Any]], epoch: int, skip: int = 0) -> Iterator[dict[str, Any]]:
+    def _batches(self, it: Iterator[dict[str, Any]], epoch: int, skip: int = 0) -> Iterator[Batch]:
         per_slot: dict[Any, dict[str, Any]] = {}
         try:
             for i, batch in enumerate(it):
-                s = batch.pop("_stats", None)
+                s = batch.pop(LOADER_STATS, None)
                 if s is not None:
                     per_slot[tuple(s.pop("slot"))] = s
                 if i < skip:

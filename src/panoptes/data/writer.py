@@ -35,6 +35,18 @@ import numpy as np
 
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
 from panoptes.errors import BusyError, DataError, MissingFileError
+from panoptes.keys import (
+    ACTION,
+    CAM_TIMESTAMP,
+    CAM_VALID,
+    JOINTS,
+    META_EPISODE,
+    META_INDEX,
+    META_TIMESTAMP,
+    SIDECAR_ENTRY,
+    Sidecar,
+    StepMeta,
+)
 from panoptes.robot.description import RobotDescription
 
 MANIFEST = "manifest.json"
@@ -123,14 +135,14 @@ class EpisodeRecorder:
         sample: dict[str, Any] = {"__key__": sample_key(step.episode_id, step.index)}
         for frame in step.frames:
             sample[image_field(frame.camera)] = encode_jpeg(frame.image, w.jpeg_quality)
-        meta = {
-            "episode": step.episode_id,
-            "index": step.index,
-            "timestamp": float(step.timestamp),
-            "joints": [float(x) for x in step.joints],
-            "action": [float(x) for x in step.action],
-            "cam_timestamp": [float(f.timestamp) for f in step.frames],
-            "cam_valid": [bool(f.valid) for f in step.frames],
+        meta: StepMeta = {
+            META_EPISODE: step.episode_id,
+            META_INDEX: step.index,
+            META_TIMESTAMP: float(step.timestamp),
+            JOINTS: [float(x) for x in step.joints],
+            ACTION: [float(x) for x in step.action],
+            CAM_TIMESTAMP: [float(f.timestamp) for f in step.frames],
+            CAM_VALID: [bool(f.valid) for f in step.frames],
         }
         sample[META_FIELD] = json.dumps(meta).encode()
         self._tar.write(sample)
@@ -158,7 +170,7 @@ class EpisodeRecorder:
             action_max=a.max(0).tolist(),
             info=dict(info or {}),
         )
-        sidecar = {"entry": entry.__dict__, "joints": j.tolist()}
+        sidecar: Sidecar = {SIDECAR_ENTRY: entry.__dict__, JOINTS: j.tolist()}
         atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
         os.replace(self._tmp, self.final)  # the commit point
         self.writer._committed(entry)
@@ -315,7 +327,8 @@ class ShardWriter:
             action_max=a.max(0).tolist(),
             info={**(known or {}).get("info", {}), "sidecar_rebuilt": True},
         )
-        atomic_write_text(shard.with_suffix(".json"), json.dumps({"entry": entry.__dict__, "joints": j.tolist()}))
+        sidecar: Sidecar = {SIDECAR_ENTRY: entry.__dict__, JOINTS: j.tolist()}
+        atomic_write_text(shard.with_suffix(".json"), json.dumps(sidecar))
         return entry
 
     def _committed(self, entry: EpisodeEntry) -> None:
@@ -404,7 +417,7 @@ def _sidecar_entry(path: Path) -> EpisodeEntry | None:
     """The entry of an episode sidecar; None (with a warning naming the file) for other JSON files."""
     try:
         data = json.loads(path.read_text())
-        return EpisodeEntry(**data["entry"])
+        return EpisodeEntry(**data[SIDECAR_ENTRY])
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
         log.warning("%s is not an episode sidecar (%s: %s): ignored", path, type(e).__name__, e)
         return None
@@ -417,19 +430,19 @@ def read_shard_trajectory(shard: Path, n_joints: int) -> tuple[list[list[float]]
         for member in tar:
             if member.name.endswith("." + META_FIELD):
                 meta = json.loads(tar.extractfile(member).read())
-                steps[int(meta["index"])] = meta
+                steps[int(meta[META_INDEX])] = meta
     if not steps or sorted(steps) != list(range(len(steps))):
         raise ValueError(f"steps {sorted(steps)[:5]}... are not 0..{len(steps) - 1}")
-    joints = [steps[i]["joints"] for i in range(len(steps))]
+    joints = [steps[i][JOINTS] for i in range(len(steps))]
     if any(len(q) != n_joints for q in joints):
         raise ValueError(f"joints do not have {n_joints} values")
-    return joints, [steps[i]["action"] for i in range(len(steps))]
+    return joints, [steps[i][ACTION] for i in range(len(steps))]
 
 
 def build_manifest(header: dict[str, Any], entries: list[EpisodeEntry]) -> dict[str, Any]:
     stats: dict[str, Any] = {}
     if entries:
-        for name in ("joints", "action"):
+        for name in (JOINTS, ACTION):
             stats[name] = {
                 "min": np.min([getattr(e, f"{name}_min") for e in entries], axis=0).tolist(),
                 "max": np.max([getattr(e, f"{name}_max") for e in entries], axis=0).tolist(),

@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from panoptes.cpu import has_amx_bf16
+from panoptes.keys import FEATURES, IMAGES
 from panoptes.policy.denoiser import CachedKVDenoiser
 
 
@@ -260,9 +261,9 @@ class InferenceEngine:
         with self._lock, torch.inference_mode(False), torch.no_grad():
             obs = _as_tensors(obs)
             start = time.perf_counter()
-            if "features" not in obs:
-                features = self._features(obs["images"])
-                obs = {k: v for k, v in obs.items() if k != "images"} | {"features": features}
+            if FEATURES not in obs:
+                features = self._features(obs[IMAGES])
+                obs = {k: v for k, v in obs.items() if k != IMAGES} | {FEATURES: features}
             memory, mask = self.policy.observation_memory(obs)  # fp32: forward kinematics stays exact
             mid = time.perf_counter()
             with self._autocast(self.decoder_bf16):  # one context for all steps: the cast weights are reused
@@ -280,7 +281,7 @@ class InferenceEngine:
         """Encode the steps of ``obs`` not cached yet, without sampling: a caller with idle time (the
         observation tick before it asks for a chunk) makes the next ``predict_action`` encode less."""
         with self._lock, torch.inference_mode(False), torch.no_grad():
-            self._features(_as_tensors(obs)["images"])
+            self._features(_as_tensors(obs)[IMAGES])
 
     # ---- features -----------------------------------------------------------------------------------------
     def _autocast(self, enabled: bool):

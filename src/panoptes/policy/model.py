@@ -1,6 +1,6 @@
 """``WholeBodyPolicy``: the paper's whole-body visuomotor diffusion policy, as a plain ``nn.Module``.
 
-Observations (docs/contracts.md): uint8 ``images`` (B, T_o, N, H, W, 3) or cached ``features``
+Observations (docs/contracts.md, ``panoptes.keys.PolicyObservation``): uint8 ``images`` (B, T_o, N, H, W, 3) or cached ``features``
 (B, T_o, N, F), ``camera_valid`` (B, T_o, N) and raw ``joints`` (B, T_o, J). Camera poses come from
 forward kinematics of those joints (or the description's fixed pose for static cameras), in the
 observation variant's camera order, the same order as the images: token k is camera k at step t.
@@ -24,6 +24,19 @@ from torch import nn
 from panoptes.config import BlinkMode, ExperimentConfig, PredictionType
 from panoptes.data.statistics import NormalizerStats
 from panoptes.encoders.base import VisionEncoder, build_encoder
+from panoptes.keys import (
+    ACTION,
+    BLINK_RATE,
+    CAMERA_VALID,
+    FEATURES,
+    IMAGES,
+    JOINTS,
+    LOSS,
+    POSE,
+    Batch,
+    LossOutput,
+    PolicyObservation,
+)
 from panoptes.observations import PoseSource, get_variant
 from panoptes.policy.augment import colour_jitter
 from panoptes.policy.blink import black_out_features, black_out_images, blink_mask
@@ -68,7 +81,7 @@ class WholeBodyPolicy(nn.Module):
             self.kinematics = CameraKinematics(robot, self.camera_names)
         else:
             self.register_buffer("static_poses", static_camera_poses(robot, self.camera_names), persistent=False)
-        self.normalizer = MinMaxNormalizer({"joints": self.n_joints, "action": self.n_joints, "pose": POSE_DIM})
+        self.normalizer = MinMaxNormalizer({JOINTS: self.n_joints, ACTION: self.n_joints, POSE: POSE_DIM})
         self.tokens = ObservationTokens(
             feature_dim=self.encoder.spec.feature_dim,
             n_joints=self.n_joints,
@@ -138,15 +151,15 @@ class WholeBodyPolicy(nn.Module):
             return self.static_poses.to(joints.dtype).expand(*joints.shape[:-1], -1, -1)
         return self.kinematics(joints)
 
-    def observation_inputs(self, obs: dict[str, torch.Tensor], *, train: bool) -> ObservationInputs:
+    def observation_inputs(self, obs: PolicyObservation, *, train: bool) -> ObservationInputs:
         """Check the observation, compute poses and features, and apply blink when ``train``."""
         device = self.device
-        joints = obs["joints"].to(device=device, dtype=torch.float32)
+        joints = obs[JOINTS].to(device=device, dtype=torch.float32)
         B = joints.shape[0]
         shape = (B, self.T_o, self.n_cameras)
         if joints.shape != (B, self.T_o, self.n_joints):
             raise ValueError(f"obs['joints'] must be (B, T_o={self.T_o}, J={self.n_joints}), got {tuple(joints.shape)}")
-        valid = obs.get("camera_valid")
+        valid = obs.get(CAMERA_VALID)
         valid = torch.ones(shape, dtype=torch.bool, device=device) if valid is None else valid.to(device, torch.bool)
         if valid.shape != shape:
             raise ValueError(f"obs['camera_valid'] must be (B, T_o, N_cam) = {shape}, got {tuple(valid.shape)}")
@@ -154,8 +167,8 @@ class WholeBodyPolicy(nn.Module):
         dropped = blink_mask(shape, blink.p if train else 0.0, device=device)
         black = train and blink.mode is BlinkMode.BLACK and blink.p > 0
 
-        if "features" in obs:
-            features = obs["features"].to(device=device, dtype=torch.float32)
+        if FEATURES in obs:
+            features = obs[FEATURES].to(device=device, dtype=torch.float32)
             if features.shape != (*shape, self.encoder.spec.feature_dim):
                 raise ValueError(
                     f"obs['features'] must be (B, T_o, N_cam, F) = {(*shape, self.encoder.spec.feature_dim)} "
@@ -163,8 +176,8 @@ class WholeBodyPolicy(nn.Module):
                 )
             if black:
                 features = black_out_features(features, dropped, self.encoder.black_feature())
-        elif "images" in obs:
-            images = obs["images"]
+        elif IMAGES in obs:
+            images = obs[IMAGES]
             if images.dtype != torch.uint8 or images.ndim != 6 or tuple(images.shape[:3]) != shape:
                 raise ValueError(
                     f"obs['images'] must be uint8 (B, T_o, N_cam, H, W, 3) with (B, T_o, N_cam) = {shape}, "
@@ -186,8 +199,8 @@ class WholeBodyPolicy(nn.Module):
         """-> observation memory (B, T_o + T_o * N, d) and its key-padding mask (True = ignore)."""
         return self.tokens(
             inputs.features,
-            self.normalizer.normalize("pose", inputs.poses),
-            self.normalizer.normalize("joints", inputs.joints),
+            self.normalizer.normalize(POSE, inputs.poses),
+            self.normalizer.normalize(JOINTS, inputs.joints),
             inputs.camera_valid,
         )
 
@@ -200,14 +213,14 @@ class WholeBodyPolicy(nn.Module):
         return self.transformer(sample, full_memory, full_mask)
 
     # ---- training and inference ---------------------------------------------------------------------
-    def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def compute_loss(self, batch: Batch) -> LossOutput:
         """Diffusion loss on a batch; blink and jitter apply when ``self.training``."""
-        action = batch["action"].to(self.device, torch.float32)
+        action = batch[ACTION].to(self.device, torch.float32)
         if action.shape[1:] != (self.T_p, self.n_joints):
             raise ValueError(
                 f"batch['action'] must be (B, T_p={self.T_p}, J={self.n_joints}), got {tuple(action.shape)}"
             )
-        action = self.normalizer.normalize("action", action)
+        action = self.normalizer.normalize(ACTION, action)
         inputs = self.observation_inputs(batch, train=self.training)
         memory, mask = self.condition(inputs)
         B = action.shape[0]
@@ -227,12 +240,12 @@ class WholeBodyPolicy(nn.Module):
             case PredictionType.V_PREDICTION:
                 target = self.noise_scheduler.get_velocity(action, noise, steps)
         loss = F.mse_loss(prediction, target)
-        return {"loss": loss, "blink_rate": inputs.dropped.float().mean().detach()}
+        return {LOSS: loss, BLINK_RATE: inputs.dropped.float().mean().detach()}
 
     @torch.no_grad()
     def predict_action(
         self,
-        obs: dict[str, torch.Tensor],
+        obs: PolicyObservation,
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
@@ -263,7 +276,7 @@ class WholeBodyPolicy(nn.Module):
             raise ValueError(f"num_inference_steps must be in [1, {self.cfg.diffusion.train_steps}], got {n_steps}")
         return n_steps
 
-    def observation_memory(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def observation_memory(self, obs: PolicyObservation) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference memory (B, T_o + T_o * N, d) and key-padding mask from an observation (no blink,
         no jitter, eval mode); what ``sample_actions`` conditions on. ``obs`` may carry ``features`` or ``images``."""
         with self.evaluating():
@@ -292,9 +305,9 @@ class WholeBodyPolicy(nn.Module):
         sample = denoise_from_noise(
             self.noise_scheduler, self.inference_steps(num_inference_steps), shape, denoise, memory, mask, generator
         )
-        return self.normalizer.unnormalize("action", sample)
+        return self.normalizer.unnormalize(ACTION, sample)
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, obs: PolicyObservation) -> torch.Tensor:
         return self.predict_action(obs)
 
 

@@ -45,6 +45,7 @@ from torch import nn
 
 from panoptes.config import ExperimentConfig
 from panoptes.encoders.base import VisionEncoder, build_encoder
+from panoptes.keys import CAMERA_VALID, FEATURES, IMAGES, JOINTS, PolicyObservation
 from panoptes.policy.schedulers import build_noise_scheduler, denoise_from_noise
 from panoptes.policy.tokens import SinusoidalEmbedding
 from panoptes.policy.transformer import DiffusionTransformer
@@ -52,6 +53,7 @@ from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import CameraKinematics
 
 SERVO_OFFSET = math.pi  # servo angle = model angle + pi (formats.md §1.5)
+RELEASE_ACTION = "action"  # not a key: the release normaliser's name (formats.md §2.4), not panoptes.keys.ACTION
 TO_INTERLEAVED = [0, 3, 1, 4, 2, 5]  # ours [R00, R10, R20, R01, R11, R21] -> release [R00, R01, R10, R11, R20, R21]
 
 
@@ -76,7 +78,7 @@ def lexicographic_camera_order(n: int) -> list[int]:
 
 def normalizer_dims(n_joints: int, n_cameras: int) -> dict[str, int]:
     """The release normaliser's keys, in its order, with their flat widths (formats.md §2.4)."""
-    dims = {"action": n_joints, "joint_pos": n_joints, "camera_pos": 3 * n_cameras, "camera_ori": 6 * n_cameras}
+    dims = {RELEASE_ACTION: n_joints, "joint_pos": n_joints, "camera_pos": 3 * n_cameras, "camera_ori": 6 * n_cameras}
     return dims | {image_key(i): 1 for i in range(n_cameras)}
 
 
@@ -204,22 +206,22 @@ class ReleasePolicy(nn.Module):
         poses = self.kinematics(joints)  # (B, T_o, N, 9), ours: column-major 6-D
         return poses[..., :3], poses[..., 3:][..., TO_INTERLEAVED]
 
-    def observation_memory(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def observation_memory(self, obs: PolicyObservation) -> tuple[torch.Tensor, torch.Tensor]:
         """-> memory (B, T_o * N + T_o, d) in the release's token order, and an all-False mask."""
         device, T, N = self.device, self.T_o, self.n_cameras
-        joints = obs["joints"].to(device=device, dtype=torch.float32)
+        joints = obs[JOINTS].to(device=device, dtype=torch.float32)
         B = joints.shape[0]
         if joints.shape != (B, T, self.n_joints):
             raise ValueError(f"obs['joints'] must be (B, T_o={T}, J={self.n_joints}), got {tuple(joints.shape)}")
-        if "features" in obs:
-            features = obs["features"].to(device=device, dtype=torch.float32)
-        elif "images" in obs:
-            features = self.image_features(obs["images"])
+        if FEATURES in obs:
+            features = obs[FEATURES].to(device=device, dtype=torch.float32)
+        elif IMAGES in obs:
+            features = self.image_features(obs[IMAGES])
         else:
             raise KeyError("observation needs 'images' (uint8 frames) or 'features'")
         if features.shape[:3] != (B, T, N):
             raise ValueError(f"features/images must be (B, T_o, N_cam={N}, ...), got {tuple(features.shape)}")
-        valid = obs.get("camera_valid")
+        valid = obs.get(CAMERA_VALID)
         if valid is not None:  # a failed camera looks like the release's blinked one: a black frame
             black = self.encoder.black_feature().to(features.dtype)
             features = torch.where(valid.to(device, torch.bool)[..., None], features, black)
@@ -259,12 +261,12 @@ class ReleasePolicy(nn.Module):
         sample = denoise_from_noise(
             self.noise_scheduler, self.inference_steps(num_inference_steps), shape, denoise, memory, mask, generator
         )
-        return self.normalizer.unnormalize("action", sample) - SERVO_OFFSET
+        return self.normalizer.unnormalize(RELEASE_ACTION, sample) - SERVO_OFFSET
 
     @torch.no_grad()
     def predict_action(
         self,
-        obs: dict[str, torch.Tensor],
+        obs: PolicyObservation,
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
@@ -272,5 +274,5 @@ class ReleasePolicy(nn.Module):
         memory, mask = self.observation_memory(obs)
         return self.sample_actions(memory, mask, num_inference_steps=n_steps, generator=generator)
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, obs: PolicyObservation) -> torch.Tensor:
         return self.predict_action(obs)

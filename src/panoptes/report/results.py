@@ -124,8 +124,8 @@ def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
         first = int(info.data.params.get("seed", 0))
         videos = {}
         for a in client.list_artifacts(r.run_id):
-            if a.path.endswith(".mp4") and a.path.startswith("episode"):
-                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path
+            if a.path.endswith(".mp4") and a.path.startswith("episode"):  # not a key: video file names
+                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path  # not a key
         compute = {}
         if r.train_run:
             m = client.get_run(r.train_run).data.metrics

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from panoptes.interfaces import Clock, Frame, FrameSource, JointSource
+from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS, RuntimeObservation
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -90,7 +91,7 @@ class ObservationAssembler:
         self.history.append(step)
         return step
 
-    def observation(self) -> dict[str, np.ndarray]:
+    def observation(self) -> RuntimeObservation:
         """``images`` (1, T_o, N, H, W, 3) uint8, ``camera_valid`` (1, T_o, N), ``joints`` (1, T_o, J);
         fewer than T_o samples so far are padded by repeating the oldest, as in training."""
         if not self.history:
@@ -98,7 +99,7 @@ class ObservationAssembler:
         steps = list(self.history)
         steps = [steps[0]] * (self.T_o - len(steps)) + steps
         return {
-            "images": np.stack([s.images for s in steps])[None],
-            "camera_valid": np.stack([s.camera_valid for s in steps])[None],
-            "joints": np.stack([s.joints for s in steps])[None].astype(np.float32),
+            IMAGES: np.stack([s.images for s in steps])[None],
+            CAMERA_VALID: np.stack([s.camera_valid for s in steps])[None],
+            JOINTS: np.stack([s.joints for s in steps])[None].astype(np.float32),
         }

@@ -26,6 +26,7 @@ import numpy as np
 
 from panoptes import threads
 from panoptes.interfaces import Clock, JointSink
+from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS, PolicyObservation, RuntimeObservation
 from panoptes.runtime.observer import ObservationAssembler
 
 
@@ -85,17 +86,17 @@ class RunStats:
     estopped: bool = False
 
 
-def policy_input(obs: dict[str, np.ndarray]) -> dict[str, Any]:
+def policy_input(obs: RuntimeObservation) -> PolicyObservation:
     import torch
 
     return {
-        "images": torch.from_numpy(np.ascontiguousarray(obs["images"])),
-        "camera_valid": torch.from_numpy(np.ascontiguousarray(obs["camera_valid"])),
-        "joints": torch.from_numpy(np.ascontiguousarray(obs["joints"], dtype=np.float32)),
+        IMAGES: torch.from_numpy(np.ascontiguousarray(obs[IMAGES])),
+        CAMERA_VALID: torch.from_numpy(np.ascontiguousarray(obs[CAMERA_VALID])),
+        JOINTS: torch.from_numpy(np.ascontiguousarray(obs[JOINTS], dtype=np.float32)),
     }
 
 
-def predict_chunk(policy: ChunkPolicy, obs: dict[str, np.ndarray]) -> np.ndarray:
+def predict_chunk(policy: ChunkPolicy, obs: RuntimeObservation) -> np.ndarray:
     """(T_p, J) float64 actions for the first batch element."""
     import torch
 
@@ -327,5 +328,5 @@ class HoldPolicy:
         self.T_o, self.T_p, self.T_a = T_o, T_p, T_a
 
     def predict_action(self, obs: dict[str, Any]) -> np.ndarray:
-        joints = np.asarray(obs["joints"])[:, -1]  # (B, J)
+        joints = np.asarray(obs[JOINTS])[:, -1]  # (B, J)
         return np.repeat(joints[:, None], self.T_p, axis=1)

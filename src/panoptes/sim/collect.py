@@ -244,4 +244,4 @@ def _progress(cfg: CollectConfig):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.episodes, desc=f"collect {cfg.task}", unit="episode")
+    return tqdm(total=cfg.episodes, desc=f"collect {cfg.task}", unit="episode")  # not a key: a progress unit

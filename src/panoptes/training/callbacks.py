@@ -47,6 +47,7 @@ class EpochLine(Callback):
         rate = steps / busy if busy > 0 else 0.0
         m = trainer.callback_metrics
         parts = [f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}", f"step {trainer.global_step}"]
+        # not a key: display labels
         for key, label in (("train/loss_epoch", "loss"), ("val/loss", "val loss"), ("eval/score", "closed-loop")):
             if key in m:
                 parts.append(f"{label} {float(m[key]):.4f}")

@@ -13,6 +13,7 @@ import torch
 
 from panoptes.config import ExperimentConfig, LRSchedule
 from panoptes.data.statistics import NormalizerStats
+from panoptes.keys import ACTION, LOSS, Batch, PolicyObservation
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot.description import RobotDescription
 from panoptes.training.checkpoint import CHECKPOINT_KEY, finish_checkpoint, restore_frozen_encoder
@@ -36,23 +37,23 @@ class PolicySystem(pl.LightningModule):
         self.stats = NormalizerStats.coerce(stats)
         self.policy.set_stats(self.stats)
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, obs: PolicyObservation) -> torch.Tensor:
         return self.policy.predict_action(obs)
 
-    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         out = self.policy.compute_loss(batch)
-        bs = batch["action"].shape[0]
-        self.log("train/loss", out["loss"], prog_bar=True, on_step=True, on_epoch=True, batch_size=bs)
-        return out["loss"]
+        bs = batch[ACTION].shape[0]
+        self.log("train/loss", out[LOSS], prog_bar=True, on_step=True, on_epoch=True, batch_size=bs)
+        return out[LOSS]
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        bs = batch["action"].shape[0]
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        bs = batch[ACTION].shape[0]
         out = self.policy.compute_loss(batch)  # eval mode: no blink, no jitter
-        self.log("val/loss", out["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
+        self.log("val/loss", out[LOSS], prog_bar=True, batch_size=bs, sync_dist=True)
         # Sampled-action error: run the full denoising loop and compare with the demonstration.
-        gen = torch.Generator(device=batch["action"].device).manual_seed(batch_idx)
+        gen = torch.Generator(device=batch[ACTION].device).manual_seed(batch_idx)
         pred = self.policy.predict_action(batch, generator=gen)  # (B, T_p, J)
-        err = pred - batch["action"]
+        err = pred - batch[ACTION]
         self.log("val/action_mse", err.pow(2).mean(), batch_size=bs, sync_dist=True)
         self.log("val/action_mae_rad", err.abs().mean(), batch_size=bs, sync_dist=True)
         T_a = self.cfg.policy.T_a
