@@ -389,10 +389,13 @@ def cmd_twin(args) -> int:
     from panoptes_hw.twin import SimTwin, TwinConfig
 
     if args.figures:
-        from panoptes_hw.twin.figures import expert_through_twin
+        from panoptes_hw.twin.figures import expert_through_twin, policy_through_twin
 
         seeds = list(range(args.seed, args.seed + (args.episodes or 3)))
-        figures = expert_through_twin(args.task, seeds, size=args.size, n_cameras=args.cameras)
+        if args.checkpoint:
+            figures = policy_through_twin(args.checkpoint, args.task, seeds, size=args.size)
+        else:
+            figures = expert_through_twin(args.task, seeds, size=args.size, n_cameras=args.cameras)
         for line in figures.lines():
             print(line)
         return 0
@@ -531,6 +534,10 @@ def register(subparsers) -> None:
     twin.add_argument("--stall-camera", action="append", metavar="CAM@S[:D]", help="stall a camera for D s")
     twin.add_argument("--kill-camera", action="append", metavar="CAM@S", help="kill a camera at S s")
     twin.add_argument("--linger", action="store_true", help="after --episodes keep the chains up until Ctrl-C")
+    twin.add_argument(
+        "--checkpoint", help="with --figures: this checkpoint through `panoptes rollout` (configs/twin.yaml), "
+        "one rollout per seed, against its `panoptes sim eval` on the same seeds",
+    )  # fmt: skip
     twin.add_argument("--figures", action="store_true", help="print the expert-through-twin and real-time figures")
     twin.add_argument("--cameras", type=int, help="render only the first N cameras")
     twin.set_defaults(func=cmd_twin)

@@ -219,6 +219,13 @@ def test_timeouts_and_crc_errors_are_retried_then_surface(chain, arm):
         arm.read_joints()
     chain.silence(7, False)
     arm.read_joints()
+    for i in range(9):  # the whole chain goes quiet mid-session (its power): the first to answer is named,
+        chain.silence(i)  # with what else it can be
+    with pytest.raises(CommunicationError, match=r"servo 0\).*Servo 0 answers first.*whole arm went quiet"):
+        arm.read_joints()
+    for i in range(9):
+        chain.silence(i, False)
+    arm.read_joints()
 
 
 def test_an_unplugged_adapter_is_a_communication_error_and_exit_still_works(robot, sysfs):

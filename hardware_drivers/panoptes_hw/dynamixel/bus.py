@@ -225,9 +225,18 @@ class DynamixelBus:
         self.stats.failures += 1
         text = self._ph.getTxRxResult(result) if self._ph is not None else str(result)
         who = f"servo {culprit}" if culprit is not None else f"servos {list(ids)}"
+        advice = "Check that servo's cable, power and ID, and the baud rate."
+        if len(ids) > 1 and culprit == ids[0] and result == COMM_RX_TIMEOUT:
+            # in a sync read the servos answer in id order: a silent first servo is as often the whole
+            # chain gone quiet (power, cable) as that one servo, and this read cannot tell which
+            advice = (
+                f"Servo {culprit} answers first, so this cannot tell whether the others would have. If the "
+                "whole arm went quiet, check its power supply, the adapter's cable and the baud rate; if "
+                f"only servo {culprit} (`panoptes hw bench` pings each), its cable and ID."
+            )
         raise CommunicationError(
             f"{what} on {self.config.port} failed after {n + 1} attempt(s): {text} (result {result}, at {who}). "
-            "Check that servo's cable, power and ID, and the baud rate.",
+            + advice,
             servo_ids=tuple(ids) if culprit is None else (culprit,),
             result=result,
             attempts=n + 1,

@@ -1,11 +1,15 @@
-"""Figures of the twin (a command, not a test): the expert's score through the twin, with the
+"""Figures of the twin (commands, not tests): the expert's score through the twin, with the
 unchanged teleop stack between the expert leader and the simulated follower, against its score in
-``panoptes sim`` on the same seeds; the twin's real-time factor and late ticks at the render size.
+``panoptes sim`` on the same seeds; the twin's real-time factor and late ticks at the render size
+(``panoptes hw twin --figures``). And a checkpoint through the unchanged ``panoptes rollout`` against
+the twin against its ``panoptes sim eval`` score on the same seeds, with the chunk latency and the
+actions skipped for it (``panoptes hw twin --figures --checkpoint CKPT``).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -121,4 +125,110 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
         sim_scores=[float(x) for x in sim_scores], real_time_factor=stats["real_time_factor"],
         late_ticks=stats["late_ticks"], ticks=stats["ticks"], frames=stats["frames"], size=size,
         cameras=len(names), wall_s=time.monotonic() - t0, stack_faults=faults,
+    )  # fmt: skip
+
+
+_ROLLOUT_LINE = re.compile(
+    r"rollout: (?P<ticks>\d+) ticks, (?P<chunks>\d+) chunks, (?P<skipped>\d+) actions skipped \(latency\), "
+    r"velocity limit hit on (?P<vlimit>\d+) ticks(?:; chunk latency p50 (?P<p50>\d+) ms, p95 (?P<p95>\d+) ms)?"
+)
+
+
+@dataclass(kw_only=True)
+class PolicyTwinFigures:
+    task: str
+    checkpoint: str
+    seeds: list[int]
+    twin_scores: list[float]
+    rollouts: list[dict]  # per rollout: its printed figures, or the error it ended with
+    sim: dict  # `panoptes sim eval`'s summary on the same seeds
+    twin_stats: dict  # the twin's real-time factor, late ticks, ticks, frames
+    wall_s: float
+
+    def lines(self) -> list[str]:
+        ran = [r for r in self.rollouts if "p50_ms" in r]
+        actions_per_chunk = [r["skipped_actions"] / r["chunks"] for r in ran if r["chunks"]]
+        return [
+            json.dumps({"figure": "policy score through the twin vs panoptes sim eval", "task": self.task,
+                        "checkpoint": self.checkpoint, "seeds": self.seeds, "twin": self.twin_scores,
+                        "twin_mean": float(np.mean(self.twin_scores)) if self.twin_scores else None,
+                        "twin_std": float(np.std(self.twin_scores, ddof=1)) if len(self.twin_scores) > 1 else None,
+                        "sim_mean": self.sim.get("score_mean"), "sim_std": self.sim.get("score_std"),
+                        "rollouts_ran": len(ran), "rollouts": len(self.rollouts)}),
+            json.dumps({"figure": "the rollout stack against the twin",
+                        "chunk_p50_ms": [r["p50_ms"] for r in ran], "chunk_p95_ms": [r["p95_ms"] for r in ran],
+                        "skipped_actions_per_chunk": [round(x, 2) for x in actions_per_chunk],
+                        "T_a_note": "actions skipped because their time had passed when their chunk arrived",
+                        "errors": [r["error"] for r in self.rollouts if "error" in r],
+                        "twin": self.twin_stats, "wall_s": round(self.wall_s, 1)}),
+        ]  # fmt: skip
+
+
+TWIN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "twin.yaml"
+TWIN_RUN_DIR = "/tmp/panoptes-twin"  # where configs/twin.yaml looks
+
+
+def policy_through_twin(
+    checkpoint: str, task: str, seeds: list[int], *, size: int = 96, duration_s: float = 26.0
+) -> PolicyTwinFigures:
+    """A checkpoint through the unchanged ``panoptes rollout`` command (``configs/twin.yaml``) against
+    ``panoptes hw twin --no-expert``, one rollout per seed (the twin gives each its own episode), then
+    ``panoptes sim eval`` of the same checkpoint on the same seeds."""
+    if Path(TWIN_RUN_DIR, "cameras.json").exists():
+        raise RuntimeError(f"{TWIN_RUN_DIR}/cameras.json exists: is another twin running? Stop it first.")
+    cli = [sys.executable, "-m", "panoptes.cli.main"]
+    t0 = time.monotonic()
+    twin = subprocess.Popen(
+        [*cli, "hw", "twin", "--task", task, "--seed", str(seeds[0]), "--episodes", str(len(seeds)),
+         "--size", str(size), "--no-expert", "--linger"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(twin.stdout), daemon=True).start()
+    rollouts: list[dict] = []
+    try:
+        deadline = time.monotonic() + 180
+        while not Path(TWIN_RUN_DIR, "cameras.json").exists():
+            if twin.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the twin did not start (exit {twin.poll()})")
+            time.sleep(0.2)
+        for seed in seeds:
+            done = subprocess.run(
+                [*cli, "rollout", "--config", str(TWIN_CONFIG), "--checkpoint", str(checkpoint),
+                 "--duration", str(duration_s)],
+                stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=duration_s + 180,
+            )  # fmt: skip
+            m = _ROLLOUT_LINE.search(done.stderr)
+            row: dict = {"seed": seed, "exit": done.returncode}
+            if m:
+                row.update(ticks=int(m["ticks"]), chunks=int(m["chunks"]), skipped_actions=int(m["skipped"]),
+                           velocity_limited=int(m["vlimit"]))  # fmt: skip
+                if m["p50"]:
+                    row.update(p50_ms=int(m["p50"]), p95_ms=int(m["p95"]))
+            errors = [x for x in done.stderr.splitlines() if x.startswith("error:")]
+            if errors or done.returncode != 0:
+                row["error"] = errors[-1] if errors else done.stderr.strip().splitlines()[-1:]
+            rollouts.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+        twin.send_signal(signal.SIGTERM)
+        twin.wait(timeout=30)
+        time.sleep(0.2)
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+    stats = json.loads("".join(lines).strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory(prefix="panoptes-twin-sim-eval-") as out:
+        ev = subprocess.run(
+            [*cli, "sim", "eval", "--checkpoint", str(checkpoint), "--task", task, "--episodes", str(len(seeds)),
+             "--seed", str(seeds[0]), "--scenario", "nominal", "--out", out, "--mlflow-uri", "", "--no-sheets"],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        if ev.returncode != 0:
+            raise RuntimeError(f"panoptes sim eval failed: {ev.stderr.strip().splitlines()[-1:]}")
+        sim = json.loads(ev.stdout[ev.stdout.index("{") :])
+    return PolicyTwinFigures(
+        task=task, checkpoint=str(checkpoint), seeds=list(seeds),
+        twin_scores=[s["score"] for s in stats["scores"][: len(seeds)]], rollouts=rollouts, sim=sim,
+        twin_stats={k: stats[k] for k in ("real_time_factor", "late_ticks", "ticks", "frames")},
+        wall_s=time.monotonic() - t0,
     )  # fmt: skip

@@ -9,7 +9,8 @@ emulated servo chains and the twin cameras.
 - Leader chain: torque-off servos held "by hand" along the task's scripted expert, which reads the
   simulated scene as it acts, so ``panoptes teleop record`` records expert demonstrations.
 - Cameras: rendered every ``1 / camera_hz`` s into the twin's shared memory (``twin/cameras.py``).
-- Episodes: ``task.episode_seconds`` of simulated time from a seed, starting when the follower
+- Episodes: ``task.episode_seconds`` of simulated time (a rollout's ends early when the task is
+  complete, as ``panoptes sim eval`` ends a policy's episode) from a seed, starting when the follower
   holds torque at home (without the expert leader: the first time it does after its torque was off,
   so each rollout gets one episode); at the end the score (the task's ``score``, as ``panoptes sim
   eval`` reports it) is logged and kept, and the next seed waits for the follower.
@@ -301,6 +302,13 @@ class SimTwin:
         if self.config.episodes is not None and self.episode >= self.config.episodes:
             self.done.set()  # the simulation goes on (the arm holds) until stop()
 
+    def _episode_over(self) -> bool:
+        """Before its time is up: the expert leader is done, or (a rollout) the task is complete, the
+        rule ``panoptes sim eval`` ends a policy's episode by."""
+        if self.expert is not None:
+            return self.expert.done
+        return not self.config.expert_leader and self.env.score().score >= 1.0
+
     def _follower_ready(self) -> bool:
         """The follower holds torque and the simulated arm is at home: an episode may start. Without
         the expert leader, also only once the torque has been off since the last episode."""
@@ -334,7 +342,7 @@ class SimTwin:
                 elif self.phase == "episode":
                     self._leader_follows()
                     tick_in_episode += 1
-                    if tick_in_episode >= episode_ticks or (self.expert is not None and self.expert.done):
+                    if tick_in_episode >= episode_ticks or self._episode_over():
                         self._end_episode()
                         self.phase, tick_in_episode = "homing", 0
                         self.seed += 1

@@ -50,6 +50,10 @@ def register(subparsers) -> None:
     e.add_argument("--variant", default=None, help="row label in reports (default: the checkpoint's experiment name)")
     e.add_argument("--T-a", dest="T_a", type=int, default=None, help="executed actions per chunk")
     e.add_argument("--async", dest="asynchronous", action="store_true", help="inference beside execution")
+    e.add_argument(
+        "--precision", choices=("auto", "fp32", "bf16"), default="auto",
+        help="the inference engine's precision (auto: bf16 only where the CPU has AMX, or on CUDA)",
+    )  # fmt: skip
     e.add_argument("--no-sheets", action="store_true", help="no contact-sheet images")
     threads.add_argument(e)
     e.set_defaults(func=_eval)
@@ -105,7 +109,7 @@ def _eval(args: argparse.Namespace) -> int:
         task=args.task, scenario=args.scenario, episodes=args.episodes, seed=args.seed, width=args.size,
         height=args.size, task_overrides=parse_sets(args.set), out_dir=args.out, mlflow_uri=args.mlflow_uri,
         experiment=args.experiment, variant=args.variant, T_a=args.T_a, asynchronous=args.asynchronous,
-        sheets=not args.no_sheets,
+        sheets=not args.no_sheets, precision=args.precision,
     )  # fmt: skip
     threads.from_args(args, "evaluation")
     r = evaluate(args.checkpoint, cfg)

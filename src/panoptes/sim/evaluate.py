@@ -57,6 +57,7 @@ class EvalConfig:
     variant: str | None = None  # the row label in reports; default from the checkpoint's config
     T_a: int | None = None
     asynchronous: bool = False
+    precision: str = "auto"  # the engine's: auto (bf16 only where it is faster), fp32 or bf16
     max_frame_age_s: float = 1.0
     blink_mode: str | None = None  # default: the checkpoint's; "mask" for reference rows
     tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags, e.g. the training seed
@@ -87,14 +88,15 @@ def resolve_policy(
         return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask", None
     if spec in (EXPERT, DO_NOTHING):
         return spec, cfg.variant or spec, cfg.blink_mode or "mask", None
-    from panoptes.policy.inference import InferenceEngine
+    from panoptes.policy.inference import InferenceConfig, InferenceEngine
     from panoptes.training.checkpoint import load_policy
 
     loaded = load_policy(spec)
     blink = cfg.blink_mode or getattr(getattr(loaded.cfg.blink, "mode", None), "value", "mask")
     # The deployment path (bf16 where the CPU has AMX, cached cross-attention K/V, rolling feature cache).
     # The runner prefetches the older step of each chunk's window, so a chunk call encodes one step.
-    return InferenceEngine(loaded.policy), cfg.variant or loaded.cfg.name, blink, loaded.robot
+    engine = InferenceEngine(loaded.policy, InferenceConfig(precision=cfg.precision))
+    return engine, cfg.variant or loaded.cfg.name, blink, loaded.robot
 
 
 def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
