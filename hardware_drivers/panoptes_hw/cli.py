@@ -422,7 +422,9 @@ def cmd_twin(args) -> int:
                 file=sys.stderr, flush=True,
             )  # fmt: skip
             t0, reported = time.monotonic(), 0
-            while twin.error is None and (args.linger or not twin.done.is_set()):
+            # after the last episode, stay until the follower's torque is off: the rollout or session
+            # driving it ends on its own and turns it off, instead of finding its port gone
+            while twin.error is None and (args.linger or not twin.done.is_set() or twin.follower_holding()):
                 time.sleep(0.1)
                 for score in twin.stats.scores[reported:]:
                     print(json.dumps({"episode": reported, **score}), flush=True)
@@ -533,7 +535,10 @@ def register(subparsers) -> None:
     twin.add_argument("--overheat", action="append", metavar="JOINT@S[:C]", help="heat a joint at S s to C degC")
     twin.add_argument("--stall-camera", action="append", metavar="CAM@S[:D]", help="stall a camera for D s")
     twin.add_argument("--kill-camera", action="append", metavar="CAM@S", help="kill a camera at S s")
-    twin.add_argument("--linger", action="store_true", help="after --episodes keep the chains up until Ctrl-C")
+    twin.add_argument(
+        "--linger", action="store_true",
+        help="after --episodes keep the chains up until Ctrl-C (without it: until the follower's torque is off)",
+    )  # fmt: skip
     twin.add_argument(
         "--checkpoint", help="with --figures: this checkpoint through `panoptes rollout` (configs/twin.yaml), "
         "one rollout per seed, against its `panoptes sim eval` on the same seeds",

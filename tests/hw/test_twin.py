@@ -141,3 +141,37 @@ def test_each_rollout_gets_its_own_twin_episode_and_an_overheat_mid_rollout_stop
         wait_for(lambda: len(twin.stats.scores) == 2, timeout_s=5.0)
         assert [s["seed"] for s in twin.stats.scores] == [cfg.seed, cfg.seed + 1]
         assert twin.error is None
+
+
+def test_hw_twin_waits_for_the_follower_torque_off_after_its_last_episode(robot, sysfs, tmp_path):
+    """`panoptes hw twin --episodes 1`: after its last episode it stays until the rollout driving the
+    follower turns the torque off, instead of pulling the port from under it."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "twin"
+    twin = subprocess.Popen(
+        [sys.executable, "-m", "panoptes.cli.main", "hw", "twin", "--task", "sweep-easy", "--episodes", "1",
+         "--episode-seconds", "0.5", "--no-expert", "--size", "16", "--cameras", "1", "--run-dir", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    out: list[str] = []
+    threading.Thread(target=lambda: out.extend(twin.stdout), daemon=True).start()
+    try:
+        wait_for(lambda: (run / "cameras.json").exists() or twin.poll() is not None, timeout_s=60.0)
+        assert twin.poll() is None, "the twin did not start"
+        follower = make_arm(str(run / "follower"), robot, sysfs, approach_velocity=4.0, retries=8)
+        with follower:
+            follower.enable_torque()
+            follower.approach(np.zeros(robot.n_joints), MonotonicClock())  # home, torque on: the episode starts
+            wait_for(lambda: any('"episode": 0' in line for line in out), timeout_s=10.0)  # and is over
+            time.sleep(6.0)  # (the twin used to shut down in about 3 s from here)
+            assert twin.poll() is None and not any("real_time_factor" in line for line in out)
+            follower.read_joints()  # the port is still there
+        twin.wait(timeout=20)  # torque off: now it goes
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+    assert twin.returncode == 0
+    time.sleep(0.2)
+    assert any("real_time_factor" in line for line in out)

@@ -309,6 +309,11 @@ class SimTwin:
             return self.expert.done
         return not self.config.expert_leader and self.env.score().score >= 1.0
 
+    def follower_holding(self) -> bool:
+        """Some follower servo has its torque on: a rollout or teleop session is still driving it."""
+        with self.follower._lock:
+            return any(s.torque_on for s in self.follower._servos)
+
     def _follower_ready(self) -> bool:
         """The follower holds torque and the simulated arm is at home: an episode may start. Without
         the expert leader, also only once the torque has been off since the last episode."""
