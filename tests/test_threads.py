@@ -51,6 +51,26 @@ def test_free_cores_sees_a_busy_process_on_our_cpu():
     assert threads.auto_threads(usable, free) == 1
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
+def test_free_cores_does_not_count_our_own_child_as_load():
+    """A stage that starts while this process's own worker still spins (collection's workers ending,
+    the data writer) sees its cores as free: the worker is ours, not another job's."""
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    before = os.sched_getaffinity(0)
+    child = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        os.sched_setaffinity(child.pid, {cpu})
+        os.sched_setaffinity(0, {cpu})
+        time.sleep(0.3)
+        usable, free = threads.free_cores(sample_s=0.4)
+    finally:
+        os.sched_setaffinity(0, before)
+        child.kill()
+        child.wait()
+    assert usable == 1
+    assert free > threads.FREE_FRACTION, f"our own spinning child counted as load: {free:.2f} free"
+
+
 def test_explicit_threads_win_and_later_calls_keep_them():
     import torch
 

@@ -27,7 +27,7 @@ policy is left to OpenMP (the user may still set it), and the thread count follo
 
 ``free_cores()`` counts the CPUs this process may run on (``sched_getaffinity``, capped by a cgroup
 CPU quota) and subtracts what other processes used over a short sample of ``/proc/stat`` (per-CPU
-busy time over ``SAMPLE_S``). The load average reacts in minutes and counts waiting processes, not
+busy time over ``SAMPLE_S``, less this process's and its children's own CPU time, as ``govern()``). The load average reacts in minutes and counts waiting processes, not
 used cores, so it is only the fallback where ``/proc/stat`` cannot be read. A CPU counts as free when
 at least ``FREE_FRACTION`` of it is idle in total; at least one thread is always used.
 """
@@ -110,20 +110,23 @@ def free_cores(sample_s: float = SAMPLE_S) -> tuple[int, float]:
     Falls back to usable minus the 1-minute load average where /proc/stat is unreadable."""
     cpus = usable_cpus()
     try:
-        a = _cpu_times()
+        a, own_a = _cpu_times(), own_cpu_jiffies()
         time.sleep(sample_s)
-        b = _cpu_times()
+        b, own_b = _cpu_times(), own_cpu_jiffies()
     except (OSError, ValueError):
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
         return len(cpus), max(0.0, len(cpus) - load)
-    idle = 0.0
+    idle, walls = 0.0, []
     for c in cpus:
         if c in a and c in b:
             busy, total = b[c][0] - a[c][0], b[c][1] - a[c][1]
             idle += 1.0 - busy / total if total > 0 else 1.0
-    if len(cpus) > len(a):  # a quota below the affinity: the idle of the whole set, capped
-        idle = min(idle, float(len(cpus)))
-    return len(cpus), idle
+            walls.append(total)
+    # what this process and its children used in the sample is not another process's load (the
+    # governor's rule): a stage that starts while our own workers finish must not halve itself
+    if walls and sum(walls) > 0:
+        idle += max(0, own_b - own_a) / (sum(walls) / len(walls))
+    return len(cpus), min(idle, float(len(cpus)))
 
 
 def auto_threads(usable: int, free: float) -> int:
