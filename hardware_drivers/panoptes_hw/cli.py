@@ -15,6 +15,7 @@ import time
 from contextlib import ExitStack
 from typing import Any
 
+from panoptes import threads
 from panoptes_hw.config import InterruptChoice, load_hardware_config
 
 
@@ -266,6 +267,9 @@ def cmd_rollout(args) -> int:
         cfg.rollout.max_duration_s = args.duration
     from panoptes.policy.inference import InferenceEngine
 
+    # threads from the free cores (or --threads / OMP_NUM_THREADS), then the runner's ticks follow the
+    # load (threads.govern); without a choice torch takes every core and spins on the ones another job holds
+    threads.configure(args.threads, why="rollout")
     loaded = load_policy(args.checkpoint, robot=robot)
     policy = InferenceEngine(loaded.policy)  # the same fast path as `panoptes sim eval` and `bench inference`
     record = args.record or cfg.rollout.record
@@ -501,6 +505,7 @@ def register(subparsers) -> None:
     roll.add_argument("--record", help="record the rollout into this dataset folder (same shard format)")
     roll.add_argument("--task", help="task name stored with the recording")
     roll.add_argument("--duration", type=float, help="seconds (default: rollout.max_duration_s)")
+    threads.add_argument(roll)
     roll.set_defaults(func=cmd_rollout)
 
     hw = subparsers.add_parser("hw", help="hardware tools: benchmarks and the servo emulator")

@@ -33,6 +33,9 @@ def test_entry_point_object_registers_the_commands():
             parser.parse_args(["rollout", "--checkpoint", "c.ckpt", "--config", "x.yaml"]).func.__name__
             == "cmd_rollout"
         )
+        rollout = ["rollout", "--checkpoint", "c.ckpt", "--config", "x.yaml"]
+        assert parser.parse_args(rollout).threads is None  # the free cores, then the load (threads.govern)
+        assert parser.parse_args([*rollout, "--threads", "1"]).threads == 1
         assert parser.parse_args(["teleop", "cameras", "status", "--config", "x.yaml"]).seconds == 5.0
         assert parser.parse_args(["hw", "bench", "--skip", "cameras"]).skip == ["cameras"]
 
