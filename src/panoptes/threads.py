@@ -26,9 +26,10 @@ policy is left to OpenMP (the user may still set it), and the thread count follo
   choice is never changed.
 
 ``free_cores()`` counts the CPUs this process may run on (``sched_getaffinity``, capped by a cgroup
-CPU quota) and subtracts what other processes used over a short sample of ``/proc/stat`` (per-CPU
-busy time over ``SAMPLE_S``, less this process's and its children's own CPU time, as ``govern()``). The load average reacts in minutes and counts waiting processes, not
-used cores, so it is only the fallback where ``/proc/stat`` cannot be read. A CPU counts as free when
+CPU quota) and subtracts what other processes used over a short sample of ``/proc/stat`` (busy time
+over ``SAMPLE_S`` less this process's and its children's own, the rule ``govern()`` uses). The load
+average reacts in minutes and counts waiting processes, not used cores, so it is only the fallback
+where ``/proc/stat`` cannot be read. A CPU counts as free when
 at least ``FREE_FRACTION`` of it is idle in total; at least one thread is always used.
 """
 
@@ -105,28 +106,39 @@ def _cpu_times() -> dict[int, tuple[int, int]]:
     return out
 
 
+Sample = tuple[dict[int, tuple[int, int]], int]  # (per-CPU (busy, total) jiffies, own jiffies)
+
+
+def _sample() -> Sample:
+    return _cpu_times(), own_cpu_jiffies()
+
+
+def _others_cores(cpus: list[int], before: Sample, after: Sample) -> float | None:
+    """Cores' worth of CPU that *other* processes used on ``cpus`` between two samples: busy time less
+    this process's and its children's own (ours is not another job's load). None over no time."""
+    (ta, own_a), (tb, own_b) = before, after
+    seen = [c for c in cpus if c in ta and c in tb]
+    total = sum(tb[c][1] - ta[c][1] for c in seen)
+    if total <= 0:
+        return None
+    busy = sum(tb[c][0] - ta[c][0] for c in seen)
+    return max(0.0, busy - max(0, own_b - own_a)) / (total / len(seen))
+
+
 def free_cores(sample_s: float = SAMPLE_S) -> tuple[int, float]:
-    """(usable CPUs, free cores measured): idle time summed over the usable CPUs during ``sample_s``.
-    Falls back to usable minus the 1-minute load average where /proc/stat is unreadable."""
+    """(usable CPUs, free cores measured): the usable CPUs less what other processes used of them
+    during ``sample_s``. Falls back to usable minus the 1-minute load average where /proc/stat is
+    unreadable."""
     cpus = usable_cpus()
     try:
-        a, own_a = _cpu_times(), own_cpu_jiffies()
+        a = _sample()
         time.sleep(sample_s)
-        b, own_b = _cpu_times(), own_cpu_jiffies()
+        b = _sample()
     except (OSError, ValueError):
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
         return len(cpus), max(0.0, len(cpus) - load)
-    idle, walls = 0.0, []
-    for c in cpus:
-        if c in a and c in b:
-            busy, total = b[c][0] - a[c][0], b[c][1] - a[c][1]
-            idle += 1.0 - busy / total if total > 0 else 1.0
-            walls.append(total)
-    # what this process and its children used in the sample is not another process's load (the
-    # governor's rule): a stage that starts while our own workers finish must not halve itself
-    if walls and sum(walls) > 0:
-        idle += max(0, own_b - own_a) / (sum(walls) / len(walls))
-    return len(cpus), min(idle, float(len(cpus)))
+    others = _others_cores(cpus, a, b)
+    return len(cpus), float(len(cpus)) if others is None else max(0.0, len(cpus) - others)
 
 
 def auto_threads(usable: int, free: float) -> int:
@@ -222,7 +234,7 @@ class Governor:
     """Moves a free-core thread choice with the other processes' load (see the module doc)."""
 
     every_s: float = GOVERN_EVERY_S
-    _mark: tuple[float, int, int, int] | None = None  # (monotonic s, busy, total, own jiffies)
+    _mark: tuple[float, Sample] | None = None  # (monotonic s, the sample then)
     _up_votes: int = 0
     changes: list[tuple[int, int, float]] = field(default_factory=list)  # (from, to, other processes' cores)
 
@@ -240,17 +252,13 @@ class Governor:
             return None
         cpus = usable_cpus()
         try:
-            times = _cpu_times()
-            own = own_cpu_jiffies()
+            sample = _sample()
         except (OSError, ValueError):
             return None
-        busy = sum(times[c][0] for c in cpus if c in times)
-        total = sum(times[c][1] for c in cpus if c in times)
-        mark, self._mark = self._mark, (now, busy, total, own)
-        if mark is None or total <= mark[2]:
+        mark, self._mark = self._mark, (now, sample)
+        others = None if mark is None else _others_cores(cpus, mark[1], sample)
+        if others is None:
             return None
-        wall = (total - mark[2]) / max(1, sum(c in times for c in cpus))  # jiffies of one CPU
-        others = max(0.0, (busy - mark[1]) - (own - mark[3])) / wall
         free = max(0.0, len(cpus) - others)
         want = auto_threads(len(cpus), free)
         import torch
