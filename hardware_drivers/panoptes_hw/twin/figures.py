@@ -16,10 +16,52 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+CLI = [sys.executable, "-m", "panoptes.cli.main"]
+
+
+@dataclass
+class _TwinProcess:
+    proc: subprocess.Popen
+    lines: list[str]  # its stdout so far: an episode's JSON line as it ends, the stats line at exit
+
+    def stats(self) -> dict:
+        return json.loads("".join(self.lines).strip().splitlines()[-1])
+
+
+def _episodes_done(lines: list[str]) -> int:
+    return sum(1 for line in lines if line.startswith('{"episode"'))
+
+
+@contextmanager
+def _twin_process(args: list[str], run_dir: str) -> Iterator[_TwinProcess]:
+    """``panoptes hw twin ARGS`` in its own process, as a user runs it (the stack driving it busy-waits
+    on the bus as on the robot and must not share an interpreter lock with the simulated servos).
+    Yields once its cameras are up in ``run_dir``; on leaving, SIGTERM (the stack is off by then) and
+    its stats line is read; on an error it is killed."""
+    proc = subprocess.Popen([*CLI, "hw", "twin", *args], stdout=subprocess.PIPE, text=True)
+    twin = _TwinProcess(proc, [])
+    reader = threading.Thread(target=lambda: twin.lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 180
+        while not Path(run_dir, "cameras.json").exists():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the twin did not start (exit {proc.poll()})")
+            time.sleep(0.2)
+        yield twin
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        reader.join(timeout=5)  # its last line, the stats
+    finally:
+        if proc.poll() is None:
+            proc.kill()
 
 
 @dataclass(kw_only=True)
@@ -76,26 +118,9 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
 
     t0 = time.monotonic()
     run = f"{tmp}/twin"
-    # The twin in its own process, as `panoptes hw twin` runs it: the stack here busy-waits on the
-    # bus like on the robot and must not share an interpreter lock with the simulated servos.
-    twin = subprocess.Popen(
-        [sys.executable, "-m", "panoptes.cli.main", "hw", "twin", "--task", task, "--seed", str(seeds[0]),
-         "--episodes", str(len(seeds)), "--size", str(size), "--run-dir", run, "--cameras", str(len(names)),
-         "--linger"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(twin.stdout), daemon=True).start()
-
-    def episodes_done() -> int:
-        return sum(1 for line in lines if line.startswith('{"episode"'))
-
-    try:
-        deadline = time.monotonic() + 180
-        while not Path(run, "cameras.json").exists():
-            if twin.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the twin did not start (exit {twin.poll()})")
-            time.sleep(0.2)
+    args = ["--task", task, "--seed", str(seeds[0]), "--episodes", str(len(seeds)), "--size", str(size),
+            "--run-dir", run, "--cameras", str(len(names)), "--linger"]  # fmt: skip
+    with _twin_process(args, run) as twin:
         cams = tuple(CameraConfig(name=n, source="twin", device=f"{run}/cameras.json", width=size, height=size)
                      for n in names)  # fmt: skip
         rig = CameraRig(CameraRigConfig(devices=cams, max_age_s=0.5, ready_timeout_s=120.0))
@@ -104,18 +129,11 @@ def expert_through_twin(task: str, seeds: list[int], size: int = 96, n_cameras: 
             session = TeleopSession(leader=leader, follower=follower, cameras=rig, writer=writer,
                                     config=TeleopConfig(), clock=MonotonicClock())  # fmt: skip
             session.prepare()
-            while twin.poll() is None and episodes_done() < len(seeds):
+            while twin.proc.poll() is None and _episodes_done(twin.lines) < len(seeds):
                 session.run(max_ticks=30)
             session.close()
             faults = list(session.summary.faults)
-        twin.send_signal(signal.SIGTERM)  # the arms are off and closed: now the twin may go
-        twin.wait(timeout=30)
-        time.sleep(0.2)
-        out = "".join(lines)
-    finally:
-        if twin.poll() is None:
-            twin.kill()
-    stats = json.loads(out.strip().splitlines()[-1])
+    stats = twin.stats()  # the arms are off and closed: the twin went
     sim_scores = []
     with SimRobot(get_task(task), SimConfig(width=16, height=16, cameras=("head_tip",))) as env:
         for seed in seeds:
@@ -176,25 +194,14 @@ def policy_through_twin(
     ``panoptes sim eval`` of the same checkpoint on the same seeds."""
     if Path(TWIN_RUN_DIR, "cameras.json").exists():
         raise RuntimeError(f"{TWIN_RUN_DIR}/cameras.json exists: is another twin running? Stop it first.")
-    cli = [sys.executable, "-m", "panoptes.cli.main"]
     t0 = time.monotonic()
-    twin = subprocess.Popen(
-        [*cli, "hw", "twin", "--task", task, "--seed", str(seeds[0]), "--episodes", str(len(seeds)),
-         "--size", str(size), "--no-expert", "--linger"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(twin.stdout), daemon=True).start()
+    args = ["--task", task, "--seed", str(seeds[0]), "--episodes", str(len(seeds)), "--size", str(size),
+            "--no-expert", "--linger"]  # fmt: skip
     rollouts: list[dict] = []
-    try:
-        deadline = time.monotonic() + 180
-        while not Path(TWIN_RUN_DIR, "cameras.json").exists():
-            if twin.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the twin did not start (exit {twin.poll()})")
-            time.sleep(0.2)
+    with _twin_process(args, TWIN_RUN_DIR) as twin:
         for seed in seeds:
             done = subprocess.run(
-                [*cli, "rollout", "--config", str(TWIN_CONFIG), "--checkpoint", str(checkpoint),
+                [*CLI, "rollout", "--config", str(TWIN_CONFIG), "--checkpoint", str(checkpoint),
                  "--duration", str(duration_s)],
                 stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=duration_s + 180,
             )  # fmt: skip
@@ -210,16 +217,10 @@ def policy_through_twin(
                 row["error"] = errors[-1] if errors else done.stderr.strip().splitlines()[-1:]
             rollouts.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
-        twin.send_signal(signal.SIGTERM)
-        twin.wait(timeout=30)
-        time.sleep(0.2)
-    finally:
-        if twin.poll() is None:
-            twin.kill()
-    stats = json.loads("".join(lines).strip().splitlines()[-1])
+    stats = twin.stats()
     with tempfile.TemporaryDirectory(prefix="panoptes-twin-sim-eval-") as out:
         ev = subprocess.run(
-            [*cli, "sim", "eval", "--checkpoint", str(checkpoint), "--task", task, "--episodes", str(len(seeds)),
+            [*CLI, "sim", "eval", "--checkpoint", str(checkpoint), "--task", task, "--episodes", str(len(seeds)),
              "--seed", str(seeds[0]), "--scenario", "nominal", "--out", out, "--mlflow-uri", "", "--no-sheets"],
             capture_output=True, text=True,
         )  # fmt: skip
