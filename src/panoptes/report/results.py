@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -112,6 +113,9 @@ class RunEpisodes:
         return dict(zip(self.seeds, self.scores))
 
 
+_VIDEO = re.compile(r"episode(\d+)_seed-?\d+\.mp4")  # sim.evaluate's episode{k:03d}_seed{seed}.mp4
+
+
 def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
     """Each run's episode scores (metric ``episode_score`` by step), episode seeds and logged videos."""
     import mlflow
@@ -124,8 +128,8 @@ def read_episodes(uri: str, runs: list[EvalRun]) -> list[RunEpisodes]:
         first = int(info.data.params.get("seed", 0))
         videos = {}
         for a in client.list_artifacts(r.run_id):
-            if a.path.endswith(".mp4") and a.path.startswith("episode"):  # not a key: video file names
-                videos[int(a.path[len("episode") : len("episode") + 3])] = a.path  # not a key
+            if m := _VIDEO.fullmatch(a.path):
+                videos[int(m[1])] = a.path
         compute = {}
         if r.train_run:
             m = client.get_run(r.train_run).data.metrics
