@@ -309,16 +309,19 @@ class SimTwin:
             return self.expert.done
         return not self.config.expert_leader and self.env.score().score >= 1.0
 
+    def _follower_torque(self) -> np.ndarray:
+        """Torque Enable of each follower servo, as the bus last set it."""
+        with self.follower._lock:
+            return np.array([s.torque_on for s in self.follower._servos])
+
     def follower_holding(self) -> bool:
         """Some follower servo has its torque on: a rollout or teleop session is still driving it."""
-        with self.follower._lock:
-            return any(s.torque_on for s in self.follower._servos)
+        return bool(self._follower_torque().any())
 
     def _follower_ready(self) -> bool:
         """The follower holds torque and the simulated arm is at home: an episode may start. Without
         the expert leader, also only once the torque has been off since the last episode."""
-        with self.follower._lock:
-            on = all(s.torque_on for s in self.follower._servos)
+        on = bool(self._follower_torque().all())
         if not on:
             self._armed = True
         return on and float(np.abs(self._q).max()) < HOME_TOLERANCE and (self.config.expert_leader or self._armed)
