@@ -235,3 +235,40 @@ def test_collect_workers_ask_to_die_with_their_parent():
     from panoptes.sim import collect
 
     assert "die_with_parent()" in inspect.getsource(collect._worker_init)
+
+
+def test_a_signal_between_the_shard_and_the_manifest_waits_for_the_manifest(robot, tmp_path, monkeypatch):
+    """SIGTERM lands right after the shard's rename: the manifest is still written before it acts."""
+    import os as real_os
+
+    from panoptes import signals
+    from panoptes.data import writer as writer_module
+
+    replace = real_os.replace
+
+    def replace_then_sigterm(src, dst):
+        replace(src, dst)
+        if str(dst).endswith(".tar"):
+            real_os.kill(real_os.getpid(), signal.SIGTERM)
+
+    w = ShardWriter(tmp_path, robot=robot, cameras=CAMS)
+    monkeypatch.setattr(writer_module.os, "replace", replace_then_sigterm)
+    with pytest.raises(signals.Interrupted) as stopped, signals.handle_signals():
+        write_episode(w)
+    monkeypatch.undo()
+    assert stopped.value.signum == signal.SIGTERM
+    assert read_manifest(tmp_path)["n_episodes"] == 1  # the episode was committed whole before the stop
+
+
+def test_an_episode_missing_from_the_manifest_is_adopted_and_said_so(robot, tmp_path, caplog):
+    """A writer SIGKILLed between shard and manifest: the next open adopts the episode and logs it."""
+    w = ShardWriter(tmp_path, robot=robot, cameras=CAMS)
+    write_episode(w)
+    before = (tmp_path / MANIFEST).read_text()
+    write_episode(w)
+    w.close()
+    (tmp_path / MANIFEST).write_text(before)  # the state a kill after the second rename leaves
+    with caplog.at_level(logging.WARNING):
+        w2 = ShardWriter(tmp_path, robot=robot, cameras=CAMS)
+    assert w2.n_episodes == 2 and read_manifest(tmp_path)["n_episodes"] == 2
+    assert "episode ep000001 was committed but is not in the manifest" in caplog.text

@@ -28,10 +28,24 @@ def wait_for(pattern_dir: Path, glob: str, proc, timeout=120.0):
     raise AssertionError(f"no {glob} in {pattern_dir} after {timeout} s")
 
 
+def wait_for_committed(out: Path, proc, timeout=120.0):
+    """Until the manifest, the commit point of an episode, lists one."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if json.loads((out / "manifest.json").read_text())["n_episodes"] >= 1:
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError(f"no episode committed in {out} after {timeout} s")
+
+
 def test_sigterm_in_sim_collect_keeps_episodes_and_exits_143(tmp_path):
     out = tmp_path / "data"
     proc = start(["sim", "collect", "--out", str(out), "--episodes", "50", "--no-progress", *FAST])
-    wait_for(out, "ep*.tar", proc)
+    wait_for_committed(out, proc)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 143, stderr

@@ -57,6 +57,7 @@ class StopRequested(BaseException):
 class _State:
     pending: int | None = None  # the first signal received while deferred
     deferring: int = 0
+    holding: int = 0  # depth of held() blocks
 
 
 _state = _State()
@@ -103,6 +104,36 @@ def deferred() -> Iterator[None]:
             yield
         finally:
             _state.deferring -= 1
+
+
+@contextlib.contextmanager
+def held() -> Iterator[None]:
+    """A block a signal must not cut in two (an episode's shard, sidecar and manifest): a SIGINT or
+    SIGTERM that arrives inside is delivered when the block ends, to the handler that was there
+    before (``Interrupted`` under ``handle_signals()``, KeyboardInterrupt or the default action
+    otherwise). Inside ``deferred()`` the signal is already only recorded, so this adds nothing.
+    SIGKILL cannot be held: the writer's recovery on the next open covers it."""
+    old = {s: signal.getsignal(s) for s in SIGNALS}
+    outermost = not (_state.deferring or _state.holding)
+    if threading.current_thread() is not threading.main_thread() or not outermost or None in old.values():
+        _state.holding += 1
+        try:
+            yield
+        finally:
+            _state.holding -= 1
+        return
+    got: list[int] = []
+    for s in SIGNALS:
+        signal.signal(s, lambda signum, frame: got.append(signum))
+    _state.holding += 1
+    try:
+        yield
+    finally:
+        _state.holding -= 1
+        for s, h in old.items():
+            signal.signal(s, h)
+        if got:
+            signal.raise_signal(got[0])
 
 
 def clear() -> None:

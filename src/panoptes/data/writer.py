@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from panoptes import signals
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
 from panoptes.errors import BusyError, DataError, MissingFileError
 from panoptes.keys import (
@@ -171,9 +172,13 @@ class EpisodeRecorder:
             info=dict(info or {}),
         )
         sidecar: Sidecar = {SIDECAR_ENTRY: entry.__dict__, JOINTS: j.tolist()}
-        atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
-        os.replace(self._tmp, self.final)  # the commit point
-        self.writer._committed(entry)
+        # Sidecar, shard and manifest go to disk as one step: a signal waits until all three are
+        # written. After a SIGKILL (or power loss) in between, the next open adopts the episode from
+        # its sidecar and shard (the ground truth) and says so.
+        with signals.held():
+            atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
+            os.replace(self._tmp, self.final)  # the episode exists from here
+            self.writer._committed(entry)
         return entry
 
     def discard(self) -> None:
@@ -282,6 +287,7 @@ class ShardWriter:
         path = self.root / MANIFEST
         entries: dict[str, EpisodeEntry] = {}
         known: dict[str, dict[str, Any]] = {}  # the old manifest's entries, for rebuilding lost sidecars
+        old = None
         if path.exists():
             old = _read_old_manifest(path)
             for key in ("description_id", "cameras"):
@@ -298,6 +304,9 @@ class ShardWriter:
             entry = _sidecar_entry(sidecar)
             if entry is not None and (self.root / entry.shard).exists():
                 entries[entry.id] = entry
+                if old is not None and entry.id not in known:
+                    log.warning("%s: episode %s was committed but is not in the manifest (its writer stopped "
+                                "before the manifest was updated): adopted", self.root, entry.id)  # fmt: skip
         for shard in sorted(self.root.glob("*.tar")):  # shards whose sidecar is gone
             if shard.stem in entries:
                 continue

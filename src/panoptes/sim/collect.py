@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from panoptes import threads
+from panoptes import signals, threads
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.robot.registry import get_robot
@@ -176,11 +176,12 @@ def collect(cfg: CollectConfig) -> CollectSummary:
                 recorder.discard()
                 summary.discarded += 1
             else:
-                recorder.commit(info={"seed": seed, "task": cfg.task, "expert_score": score,
-                                      "task_overrides": dict(cfg.task_overrides), "render": [cfg.width, cfg.height],
-                                      "action_noise": cfg.action_noise, "noise_tau_s": cfg.noise_tau_s})  # fmt: skip
-                summary.committed += 1
-                summary.steps += steps
+                with signals.held():  # the count must agree with the manifest whenever a signal lands
+                    recorder.commit(info={"seed": seed, "task": cfg.task, "expert_score": score,
+                                          "task_overrides": dict(cfg.task_overrides), "render": [cfg.width, cfg.height],
+                                          "action_noise": cfg.action_noise, "noise_tau_s": cfg.noise_tau_s})  # fmt: skip
+                    summary.committed += 1
+                    summary.steps += steps
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(score=f"{np.mean(summary.scores):.2f}", kept=summary.committed)
