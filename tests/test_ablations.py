@@ -7,6 +7,7 @@ from __future__ import annotations
 import mlflow
 
 from panoptes import ablations
+from panoptes.report.ledger import Ledger, write_ledger_report
 from panoptes.report.render import write_report
 
 TINY_PROFILE = """\
@@ -28,8 +29,22 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
         "--eval-episodes", "1", "--scenarios", "nominal", "--size", "32", "--episode-seconds", "1.5",
         "--workers", "1", "--steps", "3", "--profile", str(profile), "--mlflow-uri", uri, "--sim-task", "sweep-easy",
         "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--engine", "local",
+        "--ledger", str(tmp_path / "ledger"),
     ]  # fmt: skip
     assert ablations.main(argv) == 0
+    cells = ["whole_body/seed3", "top_down/seed3", "expert", "do-nothing"]
+    book = Ledger(root=tmp_path / "ledger")
+    records = {r["cell"]: r for r in book.records()}
+    assert sorted(records) == sorted(cells)
+    r = records["whole_body/seed3"]
+    assert r["training"]["steps"] == 3 and len(r["training"]["checkpoint_sha256"]) == 64
+    assert r["machine"]["feature_precision"] == "fp32" and r["machine"]["eval_precision"] == "fp32"
+    assert r["demonstrations"]["count"] == 2 and r["demonstrations"]["seeds"] == [0, 1]
+    assert (
+        r["evaluations"]["nominal"]["episodes"][0]["seed"] == 100000
+        and r["protocol"]["compute_rule"] == "equal steps (3)"
+    )
+    assert records["expert"]["training"] is None
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     trained = client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])
@@ -46,8 +61,14 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     assert {r.data.tags.get("panoptes.train_run") for r in evals} == {None, *ids}
     n_evals = len(evals)
 
-    # Run again: every finished cell and evaluation is found on disk, skipped and said so.
+    # Run again: every cell is in the ledger, skipped and said so, before anything is collected.
     capsys.readouterr()
+    assert ablations.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count(": skipped") == 4 and "all 4 cells are in the ledger" in out and "collecting" not in out
+
+    # --rerun: the cells run again; their finished training and evaluations are found on disk and reused.
+    argv += ["--rerun", *cells]
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
     assert out.count("training already finished in") == 2 and out.count("(skipped)") == 2 + 4
@@ -55,10 +76,11 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     # A cell that stopped half-way (no summary yet) resumes in its own folder and MLflow run.
     (whole_body,) = (tmp_path / "out" / "runs" / "whole_body").iterdir()
     (whole_body / "summary.json").unlink()
+    argv = [*argv[: argv.index("--rerun")], "--rerun", "whole_body/seed3"]
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
     assert f"resuming the half-trained run {whole_body}" in out and (whole_body / "summary.json").exists()
-    assert "1 skipped (finished), 1 resumed, 0 trained" in out
+    assert "0 skipped (finished), 1 resumed, 0 trained" in out and out.count(": skipped") == 3
     assert len(client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])) == 2
     assert len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id])) == n_evals
 
@@ -70,6 +92,20 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     assert sorted(rows[1:-1]) == ["top_down", "whole_body"]
     assert " 3 steps, " in scores and "| top_down | " in paired and "(1 vs 1 runs, 1 seeds)" in paired
     assert written["sweep-easy"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # The table from the ledger alone, with no MLflow store and no run folder: the same rows.
+    import shutil
+
+    for folder in ("out", "data"):
+        shutil.rmtree(tmp_path / folder)
+    (tmp_path / "mlflow.db").unlink()
+    from_ledger = write_ledger_report(tmp_path / "ledger", tmp_path / "ledger-report")["markdown"].read_text()
+    assert (
+        "| top_down | " in from_ledger and "expert (upper bound)" in from_ledger and "whole_body/seed3" in from_ledger
+    )
+    # ... and a fresh checkout with the ledger and nothing else skips every cell.
+    assert ablations.main(argv[: argv.index("--rerun")]) == 0
+    assert capsys.readouterr().out.count(": skipped") == 4 and not (tmp_path / "data").exists()
 
 
 def test_the_default_protocol():

@@ -39,13 +39,18 @@ def test_the_toy_matrix_through_a_local_ray(tmp_path, capsys, monkeypatch):
         "--eval-episodes", "1", "--scenarios", "nominal", "--size", "32", "--episode-seconds", "1.5",
         "--workers", "1", "--steps", "3", "--profile", str(profile), "--mlflow-uri", uri, "--sim-task", "sweep-easy",
         "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--engine", "ray", "--cell-cpus", "1",
+        "--ledger", str(tmp_path / "ledger"),
     ]  # fmt: skip
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
-    assert "4 cells on a local Ray (1 cell(s) at once)" in out and "0 skipped (finished), 0 resumed, 2 trained" in out
+    assert (
+        "4 of 4 cells to run on a local Ray (1 cell(s) at once)" in out
+        and "0 skipped (finished), 0 resumed, 2 trained" in out
+    )
     client = mlflow.MlflowClient(tracking_uri=uri)  # every cell, in its Ray worker, logged to the one store
     trained = client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])
     assert sorted(r.data.tags["panoptes.variant"] for r in trained) == ["top_down", "whole_body"]
     assert len(client.search_runs([client.get_experiment_by_name("panoptes-eval").experiment_id])) == 4
+    argv += ["--rerun", "whole_body/seed0", "top_down/seed0"]
     assert ablations.main(argv) == 0  # again: the Ray workers find the finished cells on disk
     assert "2 skipped (finished), 0 resumed, 0 trained" in capsys.readouterr().out

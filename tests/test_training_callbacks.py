@@ -43,6 +43,25 @@ def test_closed_loop_eval_logs_scores_and_keeps_best_and_last(tmp_path, dataset,
     assert "epoch 2/2" in err and "steps/s" in err and "left" in err and "closed-loop" in err
 
 
+def test_closed_loop_every_n_steps_evaluates_by_step_and_a_resumed_run_keeps_its_history(tmp_path, dataset):  # noqa: F811
+    from panoptes.sim.backend import default_gl
+    from panoptes.training.fit import train
+
+    default_gl()
+    cfg = tiny_cfg(tmp_path, dataset, "train.max_steps=4", "train.max_epochs=100", "task=sweep-easy",
+                   "closed_loop.enabled=true", "closed_loop.every_n_steps=2", "closed_loop.episodes=2",
+                   "closed_loop.size=32", "closed_loop.task_overrides={episode_seconds: 0.5}")  # fmt: skip
+    result = train(cfg)
+    history = json.loads((result.run_dir / "closed_loop.json").read_text())["history"]
+    assert [h["step"] for h in history] == [2, 4]
+    assert [e["seed"] for e in history[0]["episodes"]["nominal"]] == [200_000, 200_001]  # its own seeds
+    # A callback built on the same folder (a resumed run) starts from that history, not from nothing.
+    from panoptes.sim.closed_loop import ClosedLoopEval
+
+    again = ClosedLoopEval(cfg.closed_loop, result.run_dir, cfg.task)
+    assert [h["step"] for h in again.history] == [2, 4] and again.best_score == max(h["score"] for h in history)
+
+
 def test_closed_loop_is_off_in_the_paper_config():
     from pathlib import Path
 

@@ -56,6 +56,9 @@ REFERENCES = ("expert", "do-nothing")  # panoptes.sim.evaluate.EXPERT / DO_NOTHI
 # steps (README, "What make demo does"): every variant gets that many.
 DEFAULT_STEPS = 2400
 NO_EPOCH_CAP = 1_000_000  # with equal steps, the profile's epoch cap must not stop a run first
+# Features and inference in fp32 on every machine: bf16 where the CPU has AMX would make other numbers.
+PINNED_PRECISION = "fp32"
+HELD_OUT_METRIC = "val/action_mae_rad"  # the sampled actions' mean error on the held-out episodes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,6 +79,7 @@ class CellSpec:
     out: str
     mlflow_uri: str
     compute_rule: str
+    eval_precision: str = "fp32"  # pinned: an AMX machine and one without must make the same cells
 
     @property
     def name(self) -> str:
@@ -112,8 +116,45 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="cells at once on a local Ray (default 1 on this 2-core CPU: see docs/ablations.md)")  # fmt: skip
     p.add_argument("--cell-cpus", type=float, default=2, help="CPUs each cell reserves (Ray)")
     p.add_argument("--cell-gpus", type=float, default=0, help="GPUs each cell reserves (Ray), e.g. 1 on a GPU cluster")
+    p.add_argument("--ledger", default=None,
+                   help="the results ledger: one record per finished cell, kept in git (default "
+                        "docs/results/<task>-matrix); a cell recorded there is skipped on any machine")  # fmt: skip
+    p.add_argument("--rerun", nargs="+", default=[], metavar="CELL",
+                   help="run these cells again although the ledger has them (e.g. whole_body/seed0, expert)")  # fmt: skip
+    p.add_argument(
+        "--commit-records",
+        action="store_true",
+        help="git-commit each cell's record as soon as it is written (only that file)",
+    )
+    p.add_argument("--pilot", action="store_true",
+                   help="the training-budget pilot instead of the matrix: whole_body, seed 0, closed-loop "
+                        "evaluations every --pilot-every steps up to --pilot-steps; writes <ledger>/pilot.json")  # fmt: skip
+    p.add_argument("--pilot-every", type=int, default=1200)
+    p.add_argument("--pilot-steps", type=int, default=4800)
+    p.add_argument("--pilot-episodes", type=int, default=10, help="nominal episodes per pilot evaluation")
     p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.accelerator=gpu")
     return p.parse_args(argv)
+
+
+def ledger_dir(args: argparse.Namespace) -> Path:
+    return Path(args.ledger) if args.ledger else Path("docs") / "results" / f"{args.task}-matrix"
+
+
+def protocol(args: argparse.Namespace, sim_task: str) -> dict[str, Any]:
+    """What every cell of one matrix shares: a ledger holds cells of one protocol only."""
+    profile = None if args.profile == "none" else Path(args.profile).resolve()
+    name = "none" if profile is None else (profile.relative_to(EXPERIMENTS).as_posix() if profile.is_relative_to(EXPERIMENTS) else str(profile))  # fmt: skip
+    return {"task": args.task, "sim_task": sim_task, "compute_rule": _rule(args)[0], "profile": name,
+            "scenarios": list(args.scenarios), "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed,
+            "size": args.size, "demonstrations": args.episodes, "action_noise": args.action_noise,
+            "episode_seconds": args.episode_seconds, "feature_precision": PINNED_PRECISION,
+            "eval_precision": PINNED_PRECISION, "overrides": list(args.overrides)}  # fmt: skip
+
+
+def _rule(args: argparse.Namespace) -> tuple[str, list[str]]:
+    if args.minutes is not None:
+        return f"equal wall-clock ({args.minutes} min)", [f"train.max_minutes={args.minutes}"]
+    return f"equal steps ({args.steps})", [f"train.max_steps={args.steps}", f"train.max_epochs={NO_EPOCH_CAP}"]
 
 
 def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
@@ -122,13 +163,7 @@ def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
         raise ConfigError(f"unknown variant(s) {unknown} for {args.task}; known: {VARIANTS[args.task]}")
-    if args.minutes is not None:
-        rule, budget = f"equal wall-clock ({args.minutes} min)", [f"train.max_minutes={args.minutes}"]
-    else:
-        rule, budget = (
-            f"equal steps ({args.steps})",
-            [f"train.max_steps={args.steps}", f"train.max_epochs={NO_EPOCH_CAP}"],
-        )
+    rule, budget = _rule(args)
     profile = None if args.profile == "none" else str(Path(args.profile).resolve())
     adjust = CPU_PROFILE_ADJUST if profile == str((EXPERIMENTS / "cpu.yaml").resolve()) else {}
     out, uri = str(Path(args.out).resolve()), _absolute_uri(args.mlflow_uri)
@@ -140,7 +175,8 @@ def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
         for seed in args.seeds:
             overrides = (f"task={sim_task}", f"data.path={data.resolve()}", f"train.seed={seed}", f"tracking.uri={uri}",
                          f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={out}/runs",
-                         "train.progress_bar=false", *budget, *adjust.get(variant, []), *args.overrides)  # fmt: skip
+                         "train.progress_bar=false", f"data.feature_precision={PINNED_PRECISION}", *budget,
+                         *adjust.get(variant, []), *args.overrides)  # fmt: skip
             cells.append(CellSpec(variant=variant, seed=seed, experiment=str(EXPERIMENTS / args.task / f"{variant}.yaml"),
                                   overrides=overrides, profile=profile, **common))  # fmt: skip
     return cells
@@ -171,12 +207,22 @@ def run_cell(spec: CellSpec) -> dict[str, Any]:
         cfg = EvalConfig(task=spec.sim_task, scenario=scenario, episodes=spec.eval_episodes, seed=spec.eval_seed,
                          width=spec.size, height=spec.size, task_overrides=dict(spec.task_overrides),
                          out_dir=str(Path(spec.out) / "eval" / sub), mlflow_uri=spec.mlflow_uri,
-                         experiment="panoptes-eval", variant=spec.variant, tags=tags)  # fmt: skip
+                         experiment="panoptes-eval", variant=spec.variant, tags=tags,
+                         precision=spec.eval_precision)  # fmt: skip
         t = time.perf_counter()
         r = evaluate_or_reuse(policy, cfg)
         record["evals"].append(
-            {"scenario": scenario, "score_mean": r["score_mean"], "minutes": (time.perf_counter() - t) / 60}
+            {
+                "scenario": scenario,
+                "score_mean": r["score_mean"],
+                "minutes": (time.perf_counter() - t) / 60,
+                "episodes": [{"seed": e["seed"], "score": e["score"]} for e in r["episodes"]],
+                "result": r.get("json"),
+            }  # fmt: skip
         )
+    import torch
+
+    record["threads"] = torch.get_num_threads()
     return record
 
 
@@ -209,8 +255,12 @@ def _train(spec: CellSpec) -> dict[str, Any]:
             client.log_param(result.mlflow_run_id, "protocol.compute_rule", spec.compute_rule)
             client.log_metric(result.mlflow_run_id, "train/steps", result.steps)
             client.log_metric(result.mlflow_run_id, "train/minutes", seconds / 60)
+    from panoptes.report.ledger import sha256_file
+
     return {"status": status, "checkpoint": str(result.checkpoint), "steps": result.steps, "minutes": seconds / 60,
-            "mlflow_run_id": result.mlflow_run_id}  # fmt: skip
+            "mlflow_run_id": result.mlflow_run_id, "checkpoint_sha256": sha256_file(result.checkpoint),
+            "held_out_action_error": result.metrics.get(HELD_OUT_METRIC), "batch_size": cfg.data.batch_size,
+            "run_dir": str(result.run_dir)}  # fmt: skip
 
 
 def _segments(run_dir: Path) -> list[float]:
@@ -258,30 +308,94 @@ def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> i
     return None
 
 
+def build_record(
+    result: dict[str, Any], spec: CellSpec, proto: dict[str, Any], demos: dict[str, Any]
+) -> dict[str, Any]:
+    """A finished cell's ledger record (``panoptes.report.ledger``)."""
+    from panoptes.report import ledger
+
+    training = None
+    if spec.seed is not None:
+        training = {k: result[k] for k in ("steps", "minutes", "status", "checkpoint_sha256", "held_out_action_error",
+                                           "batch_size")}  # fmt: skip
+    evaluations = {e["scenario"]: {"episodes": e["episodes"], "score_mean": e["score_mean"], "minutes": e["minutes"]}
+                   for e in result["evals"]}  # fmt: skip
+    demo_fields = ("task", "count", "seeds", "trajectory_sha256", "images_sha256")
+    return {
+        "schema": ledger.SCHEMA, "cell": spec.name, "variant": spec.variant, "seed": spec.seed, "protocol": proto,
+        "training": training,
+        "machine": ledger.machine(threads=result.get("threads", 0), feature_precision=PINNED_PRECISION,
+                                  eval_precision=spec.eval_precision),
+        "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
+        "demonstrations": {k: demos.get(k) for k in demo_fields}, "evaluations": evaluations, "date": ledger.now(),
+    }  # fmt: skip
+
+
+def _in_ledger(record: dict[str, Any], path: Path) -> str:
+    m = record["machine"]
+    return (f"cell {record['cell']}: in the ledger ({path}; {record['date'][:10]}, {m['cpu']}, commit "
+            f"{record['git']['commit'][:8]}): skipped")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
+    from panoptes.data.identity import dataset_identity
     from panoptes.matrix import make_engine
+    from panoptes.report.ledger import Ledger, commit_record
 
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     sim_task = args.sim_task or args.task
     data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
     cells = plan(args, sim_task, data)
+    known = {c.name for c in cells}
+    if unknown := sorted(set(args.rerun) - known):
+        raise ConfigError(f"--rerun {unknown}: no such cell in this matrix; its cells: {sorted(known)}")
+    book = Ledger(root=ledger_dir(args))
+    proto = protocol(args, sim_task)
+    if args.pilot:  # before the budget exists: the pilot's record names its own steps
+        return pilot(args, sim_task, data, book)
+    book.check_protocol(proto)
+    todo = []
+    for c in cells:
+        have = None if c.name in args.rerun else book.finished(c.name)
+        if have is not None:
+            print(_in_ledger(have, book.path(c.name)))
+        else:
+            todo.append(c)
+    if not todo:
+        print(f"all {len(cells)} cells are in the ledger {book.root}; next: panoptes report --ledger {book.root}")
+        return 0
     stopped = collect_if_missing(args, sim_task, data)
     if stopped is not None:
         return stopped
+    demos = dataset_identity(data)
+    print(f"demonstrations: {demos['count']} {demos['task']} episodes, trajectories {demos['trajectory_sha256'][:12]}, "
+          f"images {demos['images_sha256'][:12]}")  # fmt: skip
+    for r in book.records():
+        if r["demonstrations"].get("trajectory_sha256") not in (None, demos["trajectory_sha256"]):
+            print(f"warning: cell {r['cell']} of the ledger was trained on demonstrations with another trajectory hash "
+                  f"({r['demonstrations']['trajectory_sha256'][:12]}); the report shows each cell's", file=sys.stderr)  # fmt: skip
     engine = make_engine(args.engine, address=args.address, parallel=args.parallel, cpus=args.cell_cpus,
                          gpus=args.cell_gpus)  # fmt: skip
-    print(f"{len(cells)} cells on {engine.describe()}; training rule: {cells[-1].compute_rule}")
+    print(f"{len(todo)} of {len(cells)} cells to run on {engine.describe()}; training rule: {cells[-1].compute_rule}")
+    by_name = {c.name: c for c in todo}
     t0, records = time.perf_counter(), []
     try:
         with handle_signals():  # SIGINT and SIGTERM alike stop the matrix with what was kept
-            for record in engine.run(run_cell, cells):
-                records.append(record)
-                print(f"cell {record['cell']}: {_said(record)}", flush=True)
+            for result in engine.run(run_cell, todo):
+                records.append(result)
+                path = book.write(build_record(result, by_name[result["cell"]], proto, demos))
+                said = (
+                    commit_record(path, f"ledger: {args.task} matrix cell {result['cell']}")
+                    if args.commit_records
+                    else ""
+                )
+                print(f"cell {result['cell']}: {_said(result)}; recorded in {path}" + (f" ({said})" if said else ""),
+                      flush=True)  # fmt: skip
     except KeyboardInterrupt as e:  # signals.Interrupted is one; a cell stopped mid-fit names what it kept
         signum = getattr(e, "signum", signal.SIGINT)
         kept = "".join(f"\n  kept: {k}" for k in getattr(e, "kept", []))
-        print(f"stopped by {signal_name(signum)}: {len(records)} of {len(cells)} cells finished before and are kept, "
+        print(f"stopped by {signal_name(signum)}: {len(records)} of {len(todo)} cells finished and are in the ledger, "
               f"a cell in training kept its last resume point{kept}\nrun the same command again to continue",
               file=sys.stderr)  # fmt: skip
         return exit_code(signum)
@@ -290,7 +404,83 @@ def main(argv: list[str] | None = None) -> int:
         f"\n{len(records)} cells in {(time.perf_counter() - t0) / 60:.1f} min: "
         + ", ".join(f"{n} {s}" for s, n in counts.items())
     )
-    print("next: panoptes report --mlflow-uri", cells[0].mlflow_uri, "  (reads the 'panoptes-eval' runs)")
+    print(f"next: panoptes report --ledger {book.root}")
+    return 0
+
+
+def choose_budget(history: list[dict[str, Any]], scenario: str = "nominal") -> dict[str, Any]:
+    """The smallest budget after which the closed-loop score stops rising: the first whose mean is within
+    one standard error (of the best budget's episodes) of the best mean. -> the choice and the rule."""
+    import numpy as np
+
+    points = sorted(((h["step"], [e["score"] for e in h["episodes"][scenario]]) for h in history), key=lambda p: p[0])
+    if not points:
+        raise ConfigError("the pilot has no closed-loop evaluation to choose a budget from")
+    means = [float(np.mean(s)) for _, s in points]
+    best = int(np.argmax(means))
+    best_scores = points[best][1]
+    se = float(np.std(best_scores, ddof=1) / np.sqrt(len(best_scores))) if len(best_scores) > 1 else 0.0
+    chosen = next(step for (step, _), m in zip(points, means) if m >= means[best] - se)
+    return {"steps": chosen, "rule": "the smallest budget whose mean score is within one standard error of the best",
+            "best_steps": points[best][0], "best_mean": means[best], "best_se": se,
+            "curve": [{"steps": st, "mean": m, "n": len(sc)} for (st, sc), m in zip(points, means)]}  # fmt: skip
+
+
+def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
+    """The training-budget pilot: whole_body, seed 0, closed-loop evaluations on their own seeds (not the
+    matrix's evaluation seeds) every ``--pilot-every`` steps; the curve and the chosen budget go to
+    ``<ledger>/pilot.json``. The one tuning the protocol allows, and only on whole_body."""
+    from panoptes.config import load_experiment
+    from panoptes.data.identity import dataset_identity
+    from panoptes.report import ledger
+
+    stopped = collect_if_missing(args, sim_task, data)
+    if stopped is not None:
+        return stopped
+    demos = dataset_identity(data)
+    pilot_args = argparse.Namespace(**{**vars(args), "steps": args.pilot_steps, "minutes": None,
+                                       "variants": ["whole_body"], "seeds": [0]})  # fmt: skip
+    (spec,) = [c for c in plan(pilot_args, sim_task, data) if c.seed is not None]
+    overrides = [*spec.overrides, "closed_loop.enabled=true", f"closed_loop.every_n_steps={args.pilot_every}",
+                 f"closed_loop.episodes={args.pilot_episodes}", "closed_loop.scenarios=[nominal]",
+                 f"closed_loop.size={args.size}", f"tracking.experiment=panoptes-ablations-{args.task}-pilot"]  # fmt: skip
+    if args.episode_seconds is not None:
+        overrides.append(f"closed_loop.task_overrides={{episode_seconds: {args.episode_seconds}}}")
+    cfg = load_experiment(spec.experiment, overrides, profiles=[spec.profile] if spec.profile else [])
+    print(f"budget pilot: whole_body seed 0, {args.pilot_steps} steps, {args.pilot_episodes} nominal episodes "
+          f"every {args.pilot_every} steps (closed-loop seeds {cfg.closed_loop.seed}+k)")  # fmt: skip
+    t = time.perf_counter()
+    with handle_signals():
+        try:
+            result = train_or_reuse(cfg, tags={"panoptes.variant": "whole_body", "panoptes.seed": "0",
+                                               "panoptes.pilot": "true"})  # fmt: skip
+        except KeyboardInterrupt as e:
+            signum = getattr(e, "signum", signal.SIGINT)
+            print(f"stopped by {signal_name(signum)}: the pilot kept its resume point; run the same command again",
+                  file=sys.stderr)  # fmt: skip
+            return exit_code(signum)
+    history = json.loads((Path(result.run_dir) / "closed_loop.json").read_text())["history"]
+    choice = choose_budget(history)
+    import torch
+
+    proto = {k: v for k, v in protocol(args, sim_task).items() if k != "compute_rule"}
+    out = {"schema": "panoptes.matrix-pilot/1", "variant": "whole_body", "seed": 0, "protocol": proto,
+           "pilot": {"every": args.pilot_every, "steps": args.pilot_steps, "episodes": args.pilot_episodes,
+                     "closed_loop_seed": cfg.closed_loop.seed},
+           "history": [{"step": h["step"], "episodes": h["episodes"], "seconds": h["seconds"]} for h in history],
+           "choice": choice, "minutes": (time.perf_counter() - t) / 60,
+           "machine": ledger.machine(threads=torch.get_num_threads(), feature_precision=PINNED_PRECISION,
+                                     eval_precision=PINNED_PRECISION),
+           "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
+           "demonstrations": {k: demos.get(k) for k in ("task", "count", "seeds", "trajectory_sha256", "images_sha256")},
+           "checkpoint_sha256": ledger.sha256_file(result.checkpoint), "date": ledger.now()}  # fmt: skip
+    path = book.root / "pilot.json"
+    ledger._write_json(path, out)
+    for p in choice["curve"]:
+        print(f"  {p['steps']:>6} steps: {p['mean']:.3f} (n={p['n']})")
+    print(f"chosen budget: {choice['steps']} steps ({choice['rule']}); written to {path}")
+    if args.commit_records:
+        print(ledger.commit_record(path, f"ledger: {args.task} matrix budget pilot"))
     return 0
 
 

@@ -252,6 +252,7 @@ class ClosedLoopConfig:
 
     enabled: bool = False
     every_n_epochs: int = 5
+    every_n_steps: int | None = None  # evaluate every this many optimiser steps instead of by epochs
     episodes: int = 2
     scenarios: tuple[str, ...] = ("nominal",)
     task: str | None = None  # the simulator task; default the experiment's task
@@ -260,6 +261,8 @@ class ClosedLoopConfig:
     task_overrides: dict[str, Any] = field(default_factory=dict)  # task options, e.g. {episode_seconds: 10}
 
     def __post_init__(self) -> None:
+        if self.every_n_steps is not None and self.every_n_steps < 1:
+            raise ConfigError(f"closed_loop.every_n_steps must be >= 1 or null, got {self.every_n_steps}")
         if self.every_n_epochs < 1 or self.episodes < 1 or not self.scenarios:
             raise ValueError(
                 f"closed_loop needs every_n_epochs >= 1, episodes >= 1 and at least one scenario, got "

@@ -14,11 +14,21 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="outputs/report", help="folder for the Markdown table and the bar chart")
     p.add_argument("--html", default=None, metavar="OUT.html", help="also write one self-contained HTML page here")
     p.add_argument("--mlflow-ui", default="http://127.0.0.1:5000", help="MLflow UI address the page's run links use")
+    p.add_argument("--ledger", default=None, metavar="DIR",
+                   help="build the table from a matrix's results ledger (e.g. docs/results/sweep-matrix) alone: "
+                        "no MLflow store, no checkpoint")  # fmt: skip
     p.set_defaults(func=_report)
 
 
 def _report(args: argparse.Namespace) -> int:
     from panoptes.report.render import write_report
+
+    if args.ledger:
+        from panoptes.report.ledger import write_ledger_report
+
+        for what, path in write_ledger_report(args.ledger, args.out).items():
+            print(f"{what}: {path}")
+        return 0
 
     written = write_report(args.mlflow_uri, args.experiment, args.out)
     for what, path in written.items():

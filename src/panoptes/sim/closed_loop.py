@@ -43,13 +43,33 @@ class ClosedLoopEval(Callback):
         self.best_score = -math.inf
         self.best_path: Path | None = None
         self.history: list[dict[str, Any]] = []
+        self._resume_history()
+
+    def _resume_history(self) -> None:
+        """A resumed run keeps the evaluations made before its stop (and its best score)."""
+        try:
+            earlier = json.loads((self.run_dir / "closed_loop.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return
+        self.history = list(earlier.get("history", []))
+        if self.history and (self.run_dir / "checkpoints" / BEST).exists():
+            self.best_score = float(earlier.get("best_score", -math.inf))
+            self.best_path = self.run_dir / "checkpoints" / BEST
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
+        if self.settings.every_n_steps is not None:
+            return
         epoch = trainer.current_epoch + 1
         last = trainer.max_epochs is not None and epoch >= trainer.max_epochs
         if epoch % self.settings.every_n_epochs and not last:
             return
         self.evaluate_now(trainer, epoch)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        n, step = self.settings.every_n_steps, trainer.global_step
+        if n is None or step % n or any(h["step"] == step for h in self.history):
+            return
+        self.evaluate_now(trainer, trainer.current_epoch + 1)
 
     def evaluate_now(self, trainer, epoch: int) -> dict[str, Any]:
         from panoptes.sim.evaluate import EvalConfig, evaluate
@@ -57,7 +77,8 @@ class ClosedLoopEval(Callback):
         s = self.settings
         ckpt_dir = self.run_dir / "checkpoints"
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-        candidate = ckpt_dir / f"closed-loop-epoch{epoch}.ckpt"
+        at = f"step{trainer.global_step}" if s.every_n_steps is not None else f"epoch{epoch}"
+        candidate = ckpt_dir / f"closed-loop-{at}.ckpt"
         start = time.perf_counter()
         # every rank takes part; EMA weights and the panoptes entry
         trainer.save_checkpoint(candidate, weights_only=False)
@@ -65,16 +86,18 @@ class ClosedLoopEval(Callback):
         if not trainer.is_global_zero:
             return {}
         scores: dict[str, float] = {}
+        episodes: dict[str, list[dict[str, float]]] = {}
         try:
             for scenario in s.scenarios:
                 r = evaluate(
                     str(candidate),
                     EvalConfig(task=self.task, scenario=scenario, episodes=s.episodes, seed=s.seed, width=s.size,
                                height=s.size, task_overrides=dict(s.task_overrides),
-                               out_dir=str(self.run_dir / "closed_loop" / f"epoch{epoch}"), sheets=False,
-                               videos=False, progress=False, variant=f"epoch{epoch}"),
+                               out_dir=str(self.run_dir / "closed_loop" / at), sheets=False,
+                               videos=False, progress=False, variant=at),
                 )  # fmt: skip
                 scores[scenario] = r["score_mean"]
+                episodes[scenario] = [{"seed": e["seed"], "score": e["score"]} for e in r["episodes"]]
             mean = sum(scores.values()) / len(scores)
             is_best = mean >= self.best_score  # a tie goes to the later, longer-trained checkpoint
             if is_best:
@@ -83,7 +106,7 @@ class ClosedLoopEval(Callback):
                 shutil.copyfile(candidate, self.best_path)
         finally:
             candidate.unlink(missing_ok=True)
-        record = {"epoch": epoch, "step": trainer.global_step, "scores": scores, "score": mean,
+        record = {"epoch": epoch, "step": trainer.global_step, "scores": scores, "episodes": episodes, "score": mean,
                   "best": is_best, "seconds": time.perf_counter() - start,
                   "checkpoint_s": saved - start, "task": self.task, "settings": asdict(s)}  # fmt: skip
         self.history.append(record)
@@ -99,7 +122,7 @@ class ClosedLoopEval(Callback):
             {"best_score": self.best_score, "best_checkpoint": str(self.best_path), "history": self.history},
             indent=1))  # fmt: skip
         shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
-        print(f"closed-loop eval at epoch {epoch}: {shown} ({record['seconds']:.1f} s)"
+        print(f"closed-loop eval at epoch {epoch}, step {trainer.global_step}: {shown} ({record['seconds']:.1f} s)"
               + (" - new best" if record["best"] else ""), file=sys.stderr, flush=True)  # fmt: skip
         return record
 

@@ -1,0 +1,286 @@
+"""The results ledger of an ablation matrix: one small JSON record per finished cell, kept in the
+repository (``docs/results/<task>-matrix/cells/``), so a matrix carries across machines.
+
+A cell is finished on every machine once its record exists: the matrix driver skips it (``--rerun``
+overrides). The bulky intermediates (demonstrations, feature caches, checkpoints, the MLflow file)
+stay on the machine that made them and are rebuilt from seeds elsewhere; what a record holds is
+enough to rebuild the whole table with no MLflow store and no checkpoint
+(``panoptes report --ledger DIR``):
+
+- the cell: variant, training seed (none for a reference row);
+- the protocol it was run under (``protocol``): one matrix, one protocol, and a record made under
+  another is refused by name;
+- training: steps, minutes, the checkpoint's sha256 and its held-out action error;
+- the machine: CPU model, AMX or not, cores, threads, feature and inference precision, torch version;
+- the git commit and the exact command;
+- the demonstrations: task, seeds, count, and a hash of their recorded joints and actions (and, apart,
+  of their images);
+- per scenario, every evaluation episode's seed and score.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from panoptes.errors import DataError
+
+SCHEMA = "panoptes.matrix-cell/1"
+CELLS = "cells"  # not a key: the records' folder inside the ledger
+PROTOCOL = "protocol.json"  # not a key: the ledger's protocol file
+REQUIRED = ("schema", "cell", "variant", "seed", "protocol", "training", "machine", "git", "command",
+            "demonstrations", "evaluations", "date")  # fmt: skip
+REQUIRED_MACHINE = ("cpu", "amx_bf16", "cores", "threads", "feature_precision", "eval_precision", "torch")
+REQUIRED_TRAINING = ("steps", "minutes", "checkpoint_sha256", "held_out_action_error")
+
+
+class LedgerError(DataError):
+    """A ledger record that cannot be used: says which file and what is wrong with it."""
+
+
+def record_name(cell: str) -> str:
+    """``whole_body/seed0`` -> ``whole_body-seed0.json``; a reference row keeps its name."""
+    return cell.replace("/", "-") + ".json"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Ledger:
+    root: Path
+
+    @property
+    def cells_dir(self) -> Path:
+        return self.root / CELLS
+
+    def path(self, cell: str) -> Path:
+        return self.cells_dir / record_name(cell)
+
+    def protocol(self) -> dict[str, Any] | None:
+        p = self.root / PROTOCOL
+        return _read_json(p) if p.exists() else None
+
+    def check_protocol(self, protocol: dict[str, Any]) -> None:
+        """Adopt ``protocol`` for an empty ledger; refuse a different one, naming the settings that differ."""
+        have = self.protocol()
+        if have is None:
+            self.root.mkdir(parents=True, exist_ok=True)
+            _write_json(self.root / PROTOCOL, protocol)
+            return
+        differ = {k for k in set(have) | set(protocol) if have.get(k) != protocol.get(k)}
+        if differ:
+            shown = "; ".join(f"{k}: ledger {have.get(k)!r}, now {protocol.get(k)!r}" for k in sorted(differ))
+            raise LedgerError(
+                f"{self.root / PROTOCOL}: this matrix was started under another protocol ({shown}); "
+                "run with the ledger's settings, or give a new ledger folder with --ledger"
+            )
+
+    def records(self) -> list[dict[str, Any]]:
+        """Every record, checked; a broken one is refused by name."""
+        if not self.cells_dir.is_dir():
+            return []
+        return [read_record(p) for p in sorted(self.cells_dir.glob("*.json"))]
+
+    def finished(self, cell: str) -> dict[str, Any] | None:
+        p = self.path(cell)
+        return read_record(p) if p.exists() else None
+
+    def write(self, record: dict[str, Any]) -> Path:
+        check_record(record, self.path(record["cell"]))
+        self.cells_dir.mkdir(parents=True, exist_ok=True)
+        path = self.path(record["cell"])
+        _write_json(path, record)
+        return path
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    record = _read_json(path)
+    check_record(record, path)
+    return record
+
+
+def check_record(record: Any, path: Path) -> None:
+    """Refuse a record that lacks a field or whose episodes are malformed, naming the file."""
+    if not isinstance(record, dict):
+        raise LedgerError(f"{path}: a ledger record must be a JSON object, got {type(record).__name__}")
+    missing = [k for k in REQUIRED if k not in record]
+    if missing:
+        raise LedgerError(
+            f"{path}: the record has no {', '.join(missing)}; rerun the cell (--rerun {record.get('cell', '?')})"
+        )
+    if record["schema"] != SCHEMA:
+        raise LedgerError(f"{path}: schema {record['schema']!r}, this panoptes reads {SCHEMA!r}")
+    for key, needed in (("machine", REQUIRED_MACHINE), ("training", REQUIRED_TRAINING)):
+        part = record[key]
+        if key == "training" and part is None and record["seed"] is None:
+            continue  # a reference row trains nothing
+        lacking = [k for k in needed if not isinstance(part, dict) or k not in part]
+        if lacking:
+            raise LedgerError(f"{path}: the record's {key} has no {', '.join(lacking)}")
+    evals = record["evaluations"]
+    if not isinstance(evals, dict) or not evals:
+        raise LedgerError(f"{path}: the record's evaluations must map each scenario to its episodes")
+    for scenario, ev in evals.items():
+        eps = ev.get("episodes") if isinstance(ev, dict) else None
+        if (
+            not isinstance(eps, list)
+            or not eps
+            or not all(isinstance(e, dict) and {"seed", "score"} <= set(e) for e in eps)
+        ):
+            raise LedgerError(f"{path}: evaluations.{scenario}.episodes must be a list of {{seed, score}}")
+
+
+def machine(*, threads: int, feature_precision: str, eval_precision: str) -> dict[str, Any]:
+    """The machine a cell ran on, as the ledger records it."""
+    import torch
+
+    from panoptes.cpu import has_amx_bf16
+
+    return {"cpu": cpu_model(), "amx_bf16": has_amx_bf16(), "cores": os.cpu_count(), "threads": int(threads),
+            "feature_precision": feature_precision, "eval_precision": eval_precision, "torch": torch.__version__,
+            "python": platform.python_version()}  # fmt: skip
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def git_state(where: Path) -> dict[str, Any]:
+    """The commit the code ran at and whether its tracked files had changes (``dirty``)."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(where), *args], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    try:
+        return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": "unknown", "dirty": None}
+
+
+def command_line() -> str:
+    return " ".join([Path(sys.executable).name, *sys.argv]) if sys.argv else "?"
+
+
+def now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def commit_record(path: Path, message: str) -> str:
+    """``git commit --only`` of one record (other staged changes stay staged). -> what git said."""
+    where = path.parent
+    top = subprocess.run(["git", "-C", str(where), "rev-parse", "--show-toplevel"], capture_output=True, text=True)
+    if top.returncode:
+        return f"not committed: {path} is not in a git repository"
+    rel = os.path.relpath(path, top.stdout.strip())
+    for cmd in (["add", "--", rel], ["commit", "-q", "--only", "-m", message, "--", rel]):
+        r = subprocess.run(["git", "-C", top.stdout.strip(), *cmd], capture_output=True, text=True)
+        if r.returncode:
+            return f"not committed ({' '.join(cmd[:1])}: {(r.stderr or r.stdout).strip()})"
+    return "committed"
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as e:
+        raise LedgerError(f"{path}: cannot read it ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise LedgerError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    from panoptes.data.writer import atomic_write_text
+
+    atomic_write_text(path, json.dumps(payload, indent=1) + "\n")
+
+
+# ---- the table from the ledger alone ---------------------------------------------------------------
+
+
+def episodes_from_records(records: list[dict[str, Any]]):
+    """Ledger records -> the report's ``RunEpisodes`` (one per cell and scenario), as MLflow would give."""
+    from panoptes.report.results import EvalRun, RunEpisodes
+
+    out = []
+    for r in records:
+        task = r["protocol"].get("sim_task") or r["protocol"].get("task", "?")
+        training = r["training"] or {}
+        for scenario, ev in r["evaluations"].items():
+            eps = ev["episodes"]
+            scores = [float(e["score"]) for e in eps]
+            run = EvalRun(run_id=f"ledger:{r['cell']}:{scenario}", task=task, scenario=scenario, variant=r["variant"],
+                          score=sum(scores) / len(scores), seed=str(eps[0]["seed"]),
+                          train_seed=None if r["seed"] is None else str(r["seed"]))  # fmt: skip
+            out.append(RunEpisodes(run=run, experiment_id="ledger", seeds=[int(e["seed"]) for e in eps], scores=scores,
+                                   train_steps=training.get("steps"), train_minutes=training.get("minutes")))  # fmt: skip
+    return out
+
+
+def provenance_table(records: list[dict[str, Any]]) -> str:
+    """Where and how every cell was made: the machine, the precision, the commit, the demonstrations."""
+    lines = ["| cell | date | CPU | AMX | threads | features / eval | torch | commit | steps | minutes | "
+             "held-out error (rad) | demonstrations |", "|---|" + "---|" * 11]  # fmt: skip
+    for r in sorted(records, key=lambda r: (r["seed"] is not None, r["variant"], r["seed"] or 0)):
+        m, t, d = r["machine"], r["training"] or {}, r["demonstrations"]
+        err, minutes = t.get("held_out_action_error"), t.get("minutes")
+        lines.append(
+            f"| {r['cell']} | {r['date'][:10]} | {m['cpu']} | {'yes' if m['amx_bf16'] else 'no'} | {m['threads']} | "
+            f"{m['feature_precision']} / {m['eval_precision']} | {m['torch']} | {r['git']['commit'][:8]}"
+            f"{' (dirty)' if r['git'].get('dirty') else ''} | {t.get('steps', '–')} | "
+            f"{'–' if minutes is None else f'{minutes:.1f}'} | {'–' if err is None else f'{err:.4f}'} | "
+            f"{d.get('count')} × {d.get('task')}, {str(d.get('trajectory_sha256'))[:12]} |"
+        )
+    return "\n".join(lines)
+
+
+def write_ledger_report(root: str | Path, out_dir: str | Path) -> dict[str, Path]:
+    """``panoptes report --ledger ROOT``: the matrix table (Markdown, PNG) from the records alone."""
+    from panoptes.report.render import bar_chart, markdown
+
+    book = Ledger(root=Path(root))
+    records = book.records()
+    if not records:
+        raise LedgerError(f"{book.cells_dir}: no cell records; run the matrix first (make ablations)")
+    episodes = episodes_from_records(records)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    text = [
+        "# Ablation matrix results (from the ledger)",
+        "",
+        f"Ledger: `{book.root}`, {len(records)} cell records.",
+        "",
+    ]
+    proto = book.protocol()
+    if proto:
+        text += ["Protocol: " + ", ".join(f"{k} = {v}" for k, v in proto.items()), ""]
+    text.append(markdown(episodes))
+    for task in sorted({e.run.task for e in episodes}):
+        written[task] = bar_chart([e.run for e in episodes], out / f"{task}.png", task, episodes)
+        text.append(f"![{task}]({task}.png)\n")
+    text += ["## Provenance of every cell", "", provenance_table(records), ""]
+    md = out / "report.md"
+    md.write_text("\n".join(text))
+    return {"markdown": md, **written}

@@ -1,0 +1,81 @@
+"""The matrix's results ledger: records are checked on read, a broken one is refused naming its file,
+and ``panoptes report --ledger`` builds the table from the records alone."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from panoptes.report.ledger import SCHEMA, Ledger, LedgerError, write_ledger_report
+
+PROTOCOL = {"task": "sweep", "sim_task": "sweep", "compute_rule": "equal steps (2400)"}
+
+
+def record(variant, seed, scores, *, first_seed=100_000, scenario="nominal"):
+    training = None if seed is None else {"steps": 2400, "minutes": 12.5, "checkpoint_sha256": "0" * 64,
+                                          "held_out_action_error": 0.04, "status": "trained"}  # fmt: skip
+    return {
+        "schema": SCHEMA, "cell": variant if seed is None else f"{variant}/seed{seed}", "variant": variant,
+        "seed": seed, "protocol": PROTOCOL, "training": training,
+        "machine": {"cpu": "Test CPU", "amx_bf16": False, "cores": 2, "threads": 2, "feature_precision": "fp32",
+                    "eval_precision": "fp32", "torch": "2.x"},
+        "git": {"commit": "a" * 40, "dirty": False}, "command": "python -m panoptes.ablations",
+        "demonstrations": {"task": "sweep", "count": 64, "seeds": list(range(64)), "trajectory_sha256": "b" * 64},
+        "evaluations": {scenario: {"episodes": [{"seed": first_seed + k, "score": s} for k, s in enumerate(scores)]}},
+        "date": "2026-12-18T00:00:00Z",
+    }  # fmt: skip
+
+
+def test_the_table_from_constructed_records_has_the_known_means_and_differences(tmp_path):
+    book = Ledger(root=tmp_path)
+    book.check_protocol(PROTOCOL)
+    for seed in range(3):  # no spread at all: every interval has zero width
+        book.write(record("whole_body", seed, [1.0] * 10))
+        book.write(record("top_down", seed, [0.5] * 10))
+    book.write(record("expert", None, [0.8] * 10))
+    md = write_ledger_report(tmp_path, tmp_path / "out")["markdown"].read_text()
+    assert "| whole_body | 100.0 [100.0, 100.0] (n=3×10)" in md
+    assert "| top_down | 50.0 [50.0, 50.0] (n=3×10)" in md
+    assert "| top_down | -50.0 [-50.0, -50.0]" in md  # the paired difference
+    assert "| top_down/seed2 | 2026-12-18 | Test CPU | no | 2 | fp32 / fp32 |" in md  # provenance
+
+
+def test_a_record_missing_a_field_is_refused_with_one_line_naming_the_file(tmp_path):
+    book = Ledger(root=tmp_path)
+    good = record("whole_body", 0, [1.0, 0.5])
+    book.write(good)
+    bad = dict(good, cell="whole_body/seed1")
+    del bad["machine"]
+    path = book.path("whole_body/seed1")
+    path.write_text(json.dumps(bad))
+    with pytest.raises(LedgerError, match="whole_body-seed1.json: the record has no machine"):
+        book.records()
+    proc = subprocess.run([sys.executable, "-m", "panoptes.cli.main", "report", "--ledger", str(tmp_path), "--out",
+                           str(tmp_path / "out")], capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) <= 2 and str(path) in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_a_ledger_of_another_protocol_is_refused_naming_what_differs(tmp_path):
+    book = Ledger(root=tmp_path)
+    book.check_protocol(PROTOCOL)
+    book.check_protocol(dict(PROTOCOL))  # the same: fine
+    with pytest.raises(LedgerError, match=r"compute_rule: ledger 'equal steps \(2400\)', now 'equal steps \(4800\)'"):
+        book.check_protocol({**PROTOCOL, "compute_rule": "equal steps (4800)"})
+
+
+def test_the_budget_is_the_smallest_within_one_standard_error_of_the_best():
+    from panoptes.ablations import choose_budget
+
+    def point(step, scores):
+        return {"step": step, "episodes": {"nominal": [{"seed": k, "score": s} for k, s in enumerate(scores)]}}
+
+    history = [point(1200, [0.2] * 10), point(2400, [0.6, 0.7] * 5), point(3600, [0.7, 0.6, 0.6, 0.7, 0.65] * 2),
+               point(4800, [0.9, 0.46] * 5)]  # fmt: skip
+    choice = choose_budget(history)
+    assert choice["best_steps"] == 4800 and choice["steps"] == 2400  # 0.65 is within one SE of 0.68
+    assert [p["steps"] for p in choice["curve"]] == [1200, 2400, 3600, 4800]
