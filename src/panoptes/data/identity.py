@@ -74,14 +74,20 @@ def dataset_identity(root: str | Path) -> dict[str, Any]:
     for e in episodes:
         t, i, n = episode_hashes(root / e["shard"])
         per_episode.append(
-            {"id": e["id"], "seed": e.get("info", {}).get("seed"), "steps": n, "trajectory": t, "images": i}
+            {
+                "id": e["id"],
+                "seed": e.get("info", {}).get("seed"),
+                "steps": n,
+                "trajectory_sha256": t,
+                "images_sha256": i,
+            }
         )
     identity = {
         "task": manifest.get("task"),
         "count": len(per_episode),
         "seeds": [e["seed"] for e in per_episode],
-        "trajectory_sha256": _combine(e["trajectory"] for e in per_episode),
-        "images_sha256": _combine(e["images"] for e in per_episode),
+        "trajectory_sha256": _combine(e["trajectory_sha256"] for e in per_episode),
+        "images_sha256": _combine(e["images_sha256"] for e in per_episode),
         "episodes": per_episode,
         "manifest_sha256": manifest_sha,
     }
