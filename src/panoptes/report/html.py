@@ -1,7 +1,7 @@
 """``panoptes report --html OUT``: the results as one self-contained page, viewable offline.
 
-Per task: the results table (mean score with a 95 % two-level bootstrap interval over seeds and
-episodes per cell, and each variant's paired difference from ``whole_body`` on the same episode seeds),
+Per task: the results table (mean score with the report's 95 % t interval over training seeds and
+shared scenes per cell, ``panoptes.report.stats``, and each variant's paired difference from ``whole_body`` on the same episode seeds),
 the bar chart, and per variant its best and its worst episode as embedded H.264 videos, each linked to
 its MLflow run. Everything (chart, videos, style) is inlined as data: nothing is fetched when the page
 opens. A small inline script counts the videos the browser could decode and says so at the bottom.
@@ -16,9 +16,18 @@ import time
 from pathlib import Path
 
 from panoptes.errors import MissingFileError
-from panoptes.report.bootstrap import Interval, bootstrap_ci, paired_difference_runs
-from panoptes.report.render import BASELINE, REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, bar_chart
+from panoptes.report.render import (
+    BASELINE,
+    REFERENCE_FIRST,
+    REFERENCE_LAST,
+    SCENARIO_ORDER,
+    _interval,
+    _order,
+    _runs,
+    bar_chart,
+)
 from panoptes.report.results import RunEpisodes, latest, read_episodes, read_runs
+from panoptes.report.stats import Interval, Method, paired_difference
 
 
 def _data_uri(path: Path, mime: str) -> str:
@@ -33,17 +42,21 @@ def _run_link(ui: str | None, ep: RunEpisodes, text: str) -> str:
 
 
 def _fmt(iv: Interval) -> str:
+    if iv.method is Method.NONE:
+        return f"{100 * iv.mean:.1f} <span class=ci>(no interval: one episode)</span>"
     return f"{100 * iv.mean:.1f} <span class=ci>[{100 * iv.low:.1f}, {100 * iv.high:.1f}]</span>"
 
 
 def _cell(eps: list[RunEpisodes], base: list[RunEpisodes] | None, ui: str | None) -> str:
     if not eps:
         return "<td>–</td>"
-    iv = bootstrap_ci([e.scores or [e.run.score] for e in eps])
-    parts = [_fmt(iv), f"<div class=n>{iv.n_runs} run(s), {iv.n_episodes} episodes</div>"]
+    iv = _interval(eps)
+    episodes = sum(len(r) for r in _runs(eps)[0])
+    note = {Method.EPISODES: ", episodes only" if iv.n_runs == 1 else ", pooled"}.get(iv.method, "")
+    parts = [_fmt(iv), f"<div class=n>{iv.n_runs} run(s), {episodes} episodes{note}</div>"]
     if base is not None:
-        diff = paired_difference_runs([e.by_seed() for e in eps], [e.by_seed() for e in base])
-        if diff is not None:
+        diff = paired_difference(_runs(eps)[0], _runs(base)[0])
+        if diff is not None and diff.method is not Method.NONE:
             sign = "+" if diff.mean >= 0 else ""
             parts.append(f"<div class=diff>Δ vs {BASELINE}: {sign}{100 * diff.mean:.1f} "
                          f"<span class=ci>[{100 * diff.low:.1f}, {100 * diff.high:.1f}]</span> "
@@ -105,8 +118,8 @@ def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "
     out.parent.mkdir(parents=True, exist_ok=True)
     body = [f"<h1>Simulation results</h1><p>MLflow store <code>{html.escape(uri)}</code>, experiment "
             f"<code>{html.escape(experiment)}</code>; written {time.strftime('%Y-%m-%d %H:%M')}. Scores in %: mean "
-            "of the runs' mean episode scores, with a 95 % bootstrap interval (runs resampled, then episodes "
-            "within each run).</p>"]  # fmt: skip
+            "of the runs' mean episode scores, with a 95 % t interval over the training seeds and the shared "
+            "evaluation scenes.</p>"]  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         for task in sorted({r.task for r in runs}):
             eps = [e for e in episodes if e.run.task == task]

@@ -1,14 +1,16 @@
-"""``panoptes report``: Markdown tables of success per variant and scenario (95 % bootstrap intervals,
-n, paired differences from whole_body, training compute) and a bar chart in the style of the paper's
-figures (one group per scenario, one bar per variant, error bars = the 95 % interval). The reference
-rows (scripted expert, do-nothing) come first and last."""
+"""``panoptes report``: Markdown tables of success per variant and scenario (95 % t intervals over the
+training seeds and shared scenes, n, paired differences from whole_body, the probability of
+improvement, what the protocol can detect, training compute) and a bar chart in the style of the
+paper's figures (one group per scenario, one bar per variant, error bars = the 95 % interval). The
+reference rows (scripted expert, do-nothing) come first and last. The statistics are in
+``panoptes.report.stats``."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from panoptes.report.bootstrap import bootstrap_ci, paired_difference_runs
 from panoptes.report.results import EvalRun, RunEpisodes, latest, read_episodes, read_runs, table
+from panoptes.report.stats import Interval, Method, Spread, cell_interval, paired_difference, probability_of_improvement
 
 REFERENCE_FIRST = ("expert",)
 REFERENCE_LAST = ("do-nothing",)
@@ -23,18 +25,24 @@ def _order(names, first=(), last=(), known=()) -> list[str]:
     return head + [n for n in names if n not in head and n not in tail] + tail
 
 
+POWER_GAPS = (0.10, 0.20)  # the paper gives its sweep baselines only in a figure: two round gaps instead
+
+
 def markdown(episodes: list[RunEpisodes]) -> str:
-    """Per task: the score table (mean, 95 % two-level bootstrap interval, n = runs x episodes), the
-    paired differences from whole_body, and each variant's training compute."""
+    """Per task: the score table (mean, 95 % interval, n = runs x episodes), the paired differences
+    from whole_body, P(whole_body > variant) with what the protocol can detect, and each variant's
+    training compute."""
     lines = []
     for task in sorted({e.run.task for e in episodes}):
         eps = [e for e in episodes if e.run.task == task]
         variants = _order([e.run.variant for e in eps], REFERENCE_FIRST, REFERENCE_LAST)
         scenarios = _order([e.run.scenario for e in eps], known=SCENARIO_ORDER)
 
-        lines += [f"### {task}", "", "Score (the paper's metric, %): mean of the runs' mean episode scores, 95 % bootstrap "
-                  "interval in brackets (training seeds resampled, then episodes within each); n = runs × episodes "
-                  "per run. The reference rows pool their runs.", ""]  # fmt: skip
+        lines += [f"### {task}", "", "Score (the paper's metric, %): mean over the runs and their episodes, 95 % t "
+                  "interval in brackets over the training seeds and the shared evaluation scenes (never narrower "
+                  "than the t interval over the seed means; `panoptes.report.stats`); n = runs × episodes per run. "
+                  "*episodes only*: one run, its training-seed spread not measured; the reference rows pool "
+                  "their runs (a fixed policy: no training seeds).", ""]  # fmt: skip
         lines += ["| variant | " + " | ".join(scenarios) + " | training: steps, minutes (per run) |",
                   "|---|" + "---|" * (len(scenarios) + 1)]  # fmt: skip
         for v in variants:
@@ -43,8 +51,9 @@ def markdown(episodes: list[RunEpisodes]) -> str:
             lines.append(f"| {label} | " + " | ".join(row) + f" | {_compute([e for e in eps if e.run.variant == v])} |")
         others = [v for v in variants if v not in (BASELINE, *REFERENCE_FIRST, *REFERENCE_LAST)]
         if any(_cell(eps, BASELINE, s) for s in scenarios) and others:
-            lines += ["", f"Paired difference from {BASELINE} (percentage points; the same evaluation seeds, 95 % "
-                      "bootstrap interval: episode seeds drawn once for both, training seeds of each side apart):", "",
+            lines += ["", f"Paired difference from {BASELINE} (percentage points, on the evaluation seeds both have; "
+                      "95 % interval: Welch over the two sides' seed means, plus the variant × scene spread when "
+                      "the scenes differ):", "",
                       f"| variant − {BASELINE} | " + " | ".join(scenarios) + " |", "|---|" + "---|" * len(scenarios)]  # fmt: skip
             for v in others:
                 lines.append(
@@ -52,6 +61,19 @@ def markdown(episodes: list[RunEpisodes]) -> str:
                     + " | ".join(_fmt_diff(_cell(eps, v, s), _cell(eps, BASELINE, s)) for s in scenarios)
                     + " |"
                 )
+            gaps = " / ".join(f"{100 * g:.0f}" for g in POWER_GAPS)
+            lines += ["", f"Probability of improvement P({BASELINE} > variant): on a random scene, a random {BASELINE} "
+                      "training run scores above a random run of the variant (ties ½), with its 95 % interval. "
+                      "*Detectable*: the smallest paired difference this protocol finds 80 % of the time at α = "
+                      f"0.05, from the spread measured here; *seeds for {gaps} pp*: training seeds per side "
+                      "needed to detect such a gap (same episodes).", "",
+                      f"| variant | scenario | P({BASELINE} > variant) | detectable (pp) | seeds for {gaps} pp |",
+                      "|---|---|---|---|---|"]  # fmt: skip
+            for v in others:
+                for s in scenarios:
+                    mine, base = _cell(eps, v, s), _cell(eps, BASELINE, s)
+                    if mine and base:
+                        lines.append(f"| {v} | {s} | " + " | ".join(_fmt_power(mine, base)) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -60,20 +82,60 @@ def _cell(eps: list[RunEpisodes], variant: str, scenario: str) -> list[RunEpisod
     return [e for e in eps if e.run.variant == variant and e.run.scenario == scenario]
 
 
+def _runs(eps: list[RunEpisodes]) -> tuple[list[dict[int, float]], bool]:
+    """Each run's episode seed -> score (a run logged without episodes: its mean score, under a seed of its
+    own), and whether they pool (no training seeds: repeated evaluations of one fixed policy)."""
+    runs = [e.by_seed() or {-(k + 1): e.run.score} for k, e in enumerate(eps)]
+    return runs, all(e.run.train_seed is None for e in eps)
+
+
+def _interval(eps: list[RunEpisodes]) -> Interval:
+    runs, pooled = _runs(eps)
+    return cell_interval(runs, pooled=pooled)
+
+
 def _fmt(eps: list[RunEpisodes]) -> str:
     if not eps:
         return "–"
-    iv = bootstrap_ci([e.scores or [e.run.score] for e in eps])
+    iv = _interval(eps)
     per_run = {len(e.scores) for e in eps}
-    n = f"{iv.n_runs}×{per_run.pop()}" if len(per_run) == 1 else f"{iv.n_runs} runs, {iv.n_episodes} episodes"
-    return f"{100 * iv.mean:.1f} [{100 * iv.low:.1f}, {100 * iv.high:.1f}] (n={n})"
+    n = (
+        f"{iv.n_runs}×{per_run.pop()}"
+        if len(per_run) == 1
+        else f"{iv.n_runs} runs, {sum(map(len, _runs(eps)[0]))} episodes"
+    )
+    pooled = _runs(eps)[1]
+    note = "; episodes only" if iv.n_runs == 1 else "; pooled" if pooled else ""
+    note += {Method.RUN_MEANS: "; run means", Method.NONE: "; no interval"}.get(iv.method, "")
+    if iv.method is Method.NONE:
+        return f"{100 * iv.mean:.1f} (n={n}{note})"
+    return f"{100 * iv.mean:.1f} [{100 * iv.low:.1f}, {100 * iv.high:.1f}] (n={n}{note})"
 
 
 def _fmt_diff(eps: list[RunEpisodes], base: list[RunEpisodes]) -> str:
-    d = paired_difference_runs([e.by_seed() for e in eps], [e.by_seed() for e in base]) if eps and base else None
+    d = paired_difference(_runs(eps)[0], _runs(base)[0]) if eps and base else None
     if d is None:
         return "–"
-    return f"{100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] ({d.n_runs} vs {len(base)} runs, {d.n_episodes} seeds)"
+    note = "; episodes only" if d.method is Method.EPISODES else ""
+    span = "" if d.method is Method.NONE else f" [{100 * d.low:+.1f}, {100 * d.high:+.1f}]"
+    return f"{100 * d.mean:+.1f}{span} ({d.n_runs} vs {len(base)} runs, {d.n_episodes} seeds{note})"
+
+
+def _fmt_power(eps: list[RunEpisodes], base: list[RunEpisodes]) -> list[str]:
+    """[P(baseline > variant) with its interval, detectable difference, seeds needed per gap]."""
+    runs, base_runs = _runs(eps)[0], _runs(base)[0]
+    p = probability_of_improvement(base_runs, runs)
+    if p is None:
+        return ["–", "–", "–"]
+    poi = f"{p.mean:.2f}" + ("" if p.method is Method.NONE else f" [{p.low:.2f}, {p.high:.2f}]")
+    spread = Spread.from_runs(runs, base_runs)
+    if spread is None:
+        return [poi, "– (needs ≥ 2 runs a side)", "–"]
+    seeds = min(len(runs), len(base_runs))
+    gap = spread.detectable(seeds, p.n_episodes)
+    detect = f"{100 * gap:.1f} at {seeds} seeds" if gap <= 1 else f"> 100 at {seeds} seeds"
+    need = [spread.seeds_needed(g, p.n_episodes) for g in POWER_GAPS]
+    return [poi, detect, " / ".join("> 1000" if n is None else str(n) for n in need)]
 
 
 def _compute(runs: list[RunEpisodes]) -> str:
@@ -86,7 +148,7 @@ def _compute(runs: list[RunEpisodes]) -> str:
 
 
 def bar_chart(runs: list[EvalRun], path: Path, task: str, episodes: list[RunEpisodes] | None = None) -> Path:
-    """Error bars: the 95 % bootstrap interval when ``episodes`` are given, else the spread over runs."""
+    """Error bars: the report's 95 % interval when ``episodes`` are given, else the spread over runs."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,8 +169,8 @@ def bar_chart(runs: list[EvalRun], path: Path, task: str, episodes: list[RunEpis
             err = np.zeros((2, len(scenarios)))  # (below, above) the mean
             for k, s in enumerate(scenarios):
                 mine = [e for e in episodes if (e.run.task, e.run.variant, e.run.scenario) == (task, v, s)]
-                if mine:
-                    iv = bootstrap_ci([e.scores or [e.run.score] for e in mine])
+                iv = _interval(mine) if mine else None
+                if iv is not None and iv.method is not Method.NONE:
                     err[:, k] = 100 * (iv.mean - iv.low), 100 * (iv.high - iv.mean)
         x = np.arange(len(scenarios)) + (i - (len(variants) - 1) / 2) * width
         colour = "0.35" if v in REFERENCE_FIRST else "0.75" if v in REFERENCE_LAST else colours(i % 10)
