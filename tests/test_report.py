@@ -1,6 +1,7 @@
-"""``panoptes report``: MLflow evaluation runs -> Markdown table (mean and bootstrap interval over seeds) + PNG."""
+"""``panoptes report``: MLflow evaluation runs -> Markdown table (mean and t interval) + PNG."""
 
 import numpy as np
+from scipy import stats
 
 from panoptes.report.render import write_report
 from panoptes.report.results import read_runs, table
@@ -36,9 +37,11 @@ def test_report_table_and_chart(tmp_path):
     md = written["markdown"].read_text()
     lines = [ln for ln in md.splitlines() if ln.startswith("|")]
     assert lines[0] == "| variant | nominal | camera-dropout | training: steps, minutes (per run) |"
-    assert lines[2].startswith("| expert (upper bound) | 95.0 [90.0, 100.0] (n=2×1)")
-    assert lines[-1].startswith("| do-nothing (lower bound) | 0.0 [0.0, 0.0] (n=2×1) | – |")
-    assert "| whole-body | 70.0 [60.0, 80.0] (n=2×1) | 60.0 [50.0, 70.0] (n=2×1) | – |" in md
+    # runs without training seeds pool their episodes: a t interval (1 df) over the two scores
+    half = 100 * stats.t.ppf(0.975, 1) * np.std([1.0, 0.9], ddof=1) / np.sqrt(2)
+    assert lines[2].startswith(f"| expert (upper bound) | 95.0 [{95 - half:.1f}, 100.0] (n=2×1; pooled)")
+    assert lines[-1].startswith("| do-nothing (lower bound) | 0.0 [0.0, 0.0] (n=2×1; pooled) | – |")
+    assert "| whole-body | 70.0 [0.0, 100.0] (n=2×1; pooled) | 60.0 [0.0, 100.0] (n=2×1; pooled) | – |" in md
     png = written["sweep"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 

@@ -1,4 +1,5 @@
-"""The bootstrap intervals, and the HTML report page built from a real MLflow store with real videos."""
+"""The report's intervals as the HTML page uses them, and the page built from a real MLflow store with
+real videos."""
 
 import re
 import shutil
@@ -8,31 +9,32 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from panoptes.report.bootstrap import bootstrap_ci, paired_difference
+from panoptes.report.stats import Method, cell_interval, paired_difference
 from panoptes.sim.evaluate import log_to_mlflow
 from panoptes.viz.video import VideoWriter
 
 
-def test_bootstrap_interval_covers_the_mean_and_sees_both_levels():
+def test_cell_interval_covers_the_mean_and_sees_both_levels():
     rng = np.random.default_rng(0)
-    flat = bootstrap_ci([[0.5] * 10, [0.5] * 10])
-    assert flat.mean == flat.low == flat.high == 0.5 and flat.n_runs == 2 and flat.n_episodes == 20
-    few = bootstrap_ci([rng.uniform(size=5).tolist()])
-    many = bootstrap_ci([rng.uniform(size=200).tolist()])
+    flat = cell_interval([dict.fromkeys(range(10), 0.5), dict.fromkeys(range(10), 0.5)])
+    assert flat.mean == flat.low == flat.high == 0.5 and flat.n_runs == 2 and flat.n_episodes == 10
+    few = cell_interval([dict(enumerate(rng.uniform(size=5)))])
+    many = cell_interval([dict(enumerate(rng.uniform(size=200)))])
     assert few.low <= few.mean <= few.high and many.high - many.low < few.high - few.low
     # runs that disagree: a wide interval however many episodes each has (the seed level counts)
-    apart = bootstrap_ci([[0.0] * 100, [1.0] * 100, [0.0] * 100, [1.0] * 100])
+    apart = cell_interval([dict.fromkeys(range(100), v) for v in (0.0, 1.0, 0.0, 1.0)])
     assert apart.mean == 0.5 and apart.high - apart.low > 0.4
     with pytest.raises(ValueError, match="at least one run"):
-        bootstrap_ci([[]])
+        cell_interval([{}])
 
 
 def test_paired_difference_uses_the_shared_episode_seeds():
-    base = {s: [0.2 + 0.01 * s] for s in range(20)}
-    shifted = {s: [v[0] + 0.3] for s, v in base.items()}
-    d = paired_difference(shifted, base)
+    base = {s: 0.2 + 0.01 * s for s in range(20)}
+    shifted = {s: v + 0.3 for s, v in base.items()}
+    d = paired_difference([shifted], [base])
     assert d.mean == pytest.approx(0.3) and d.high - d.low < 1e-9 and d.n_episodes == 20
-    assert paired_difference({100: [1.0]}, base) is None
+    assert d.method is Method.EPISODES  # one run a side: the paired t over episodes
+    assert paired_difference([{100: 1.0}], [base]) is None
 
 
 def _video(path: Path, colour) -> None:
