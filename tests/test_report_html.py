@@ -33,7 +33,7 @@ def test_paired_difference_uses_the_shared_episode_seeds():
     shifted = {s: v + 0.3 for s, v in base.items()}
     d = paired_difference([shifted], [base])
     assert d.mean == pytest.approx(0.3) and d.high - d.low < 1e-9 and d.n_episodes == 20
-    assert d.method is Method.EPISODES  # one run a side: the paired t over episodes
+    assert d.method is Method.EXACT  # a constant shift: no spread to make an interval of
     assert paired_difference([{100: 1.0}], [base]) is None
 
 

@@ -32,11 +32,12 @@ SETTINGS = [
 
 
 @pytest.mark.parametrize("setting", SETTINGS, ids=lambda s: f"{s.family}-seed{s.seed}-ep{s.episode}-{s.scenes}")
-def test_cell_and_paired_intervals_cover_95_percent_at_three_seeds(setting):
+def test_cell_paired_and_improvement_intervals_cover_95_percent_at_three_seeds(setting):
     # 2000 constructed matrices: the coverage's own standard error is 0.005, so the band is ±4 of them
     result = coverage(setting, trials=2000, seed=7)
     assert 0.93 <= result["coverage"]["cell"] <= 0.97, result
     assert 0.93 <= result["coverage"]["difference"] <= 0.97, result
+    assert 0.93 <= result["coverage"]["improvement"] <= 0.97, result
 
 
 def test_the_public_interval_is_the_batched_one():
@@ -61,6 +62,7 @@ def test_probability_of_improvement_is_mann_whitney_per_episode_seed_with_ties_h
     assert p.mean == pytest.approx(np.mean(per_seed)) and p.low <= p.mean <= p.high
     always = probability_of_improvement([{0: 1.0, 1: 0.9}] * 2, [{0: 0.2, 1: 0.1, 2: 0.5}] * 2)
     assert always.mean == 1.0 and always.n_episodes == 2  # seed 2 is not shared
+    assert always.high == 1.0 and 0.0 < always.low < 0.9  # no spread seen, yet two runs a side prove little
     assert probability_of_improvement([{0: 0.5}], [{0: 0.5}]).mean == 0.5
 
 

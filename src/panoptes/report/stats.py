@@ -196,20 +196,48 @@ def improvement_table(better: np.ndarray, other: np.ndarray) -> np.ndarray:
     return (a > b) + 0.5 * (a == b)
 
 
-def improvement_estimate(better: np.ndarray, other: np.ndarray) -> Estimate:
-    """P(better > other) over the (..., R_a, R_b, E) table of comparisons, with the crossed
-    random-effects variance of its mean (``crossed_variance``); floor: the two training-seed main
-    effects (each side's run means of the table), Welch-combined."""
+@dataclass(frozen=True)
+class ShareEstimate(Estimate):
+    """An estimate of a probability: its interval is Wilson's score form with the effective sample
+    size θ̂(1 − θ̂)/var, so it stays inside [0, 1] and does not shrink to a point near 0 or 1."""
+
+    n_max: float = 1.0  # the table's cells: no more information than that
+    n_none: float = 1.0  # the effective size where the data show no spread (θ̂ at 0 or 1)
+
+    def bounds(self, level: float, clip: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        from scipy import stats
+
+        m, var = np.asarray(self.mean, float), np.asarray(self.var, float)
+        pq = m * (1 - m)
+        spread = (var > 0) & (pq > 0)
+        df = np.where(spread, np.minimum(self.df, 1e9), np.maximum(self.floor_df, 1.0))
+        t = stats.t.ppf(0.5 + level / 2, df)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            n = np.clip(np.where(spread, pq / np.where(spread, var, 1.0), self.n_none), 1.0, self.n_max)
+        centre = (m + t**2 / (2 * n)) / (1 + t**2 / n)
+        half = t / (1 + t**2 / n) * np.sqrt(pq / n + t**2 / (4 * n**2))
+        return np.clip(centre - half, *clip), np.clip(centre + half, *clip)
+
+
+def improvement_estimate(better: np.ndarray, other: np.ndarray) -> ShareEstimate:
+    """P(better > other) over the (..., R_a, R_b, E) table of comparisons.
+
+    Its variance is that of the runs' placements (each side's run means of the table, as DeLong's for
+    the area under a ROC curve: σ²/R per side), its df Satterthwaite's for the crossed table
+    (``crossed_variance``), the interval Wilson's score form. The crossed variance itself, whose
+    clipped components add up, ran 1.6 × too large where the seeds agree; the placements' did not."""
     h = improvement_table(better, other)
-    mean, var, df = crossed_variance(h, 3)
+    mean, crossed, df = crossed_variance(h, 3)
     seeds = []
     for axis in (-3, -2):
         r = h.shape[axis]
         if r > 1:
             means = h.mean(axis=tuple(a for a in (-3, -2, -1) if a != axis))
             seeds.append((means.var(axis=-1, ddof=1) / r, r - 1))
-    floor_var, floor_df = _satterthwaite(seeds, mean.shape)
-    return Estimate(mean, var, df, floor_var, floor_df)
+    var = _satterthwaite(seeds, mean.shape)[0] if seeds else crossed  # one run a side: the episodes'
+    ra, rb, e = h.shape[-3:]
+    none_df = np.full(mean.shape, float(min(ra, rb) - 1 if min(ra, rb) > 1 else max(e - 1, 1)))
+    return ShareEstimate(mean, var, df, var, none_df, n_max=float(ra * rb * e), n_none=float(ra * rb))
 
 
 def crossed_variance(x: np.ndarray, n_factors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -258,7 +286,7 @@ def _interval(est: Estimate | None, point: float, *, level, clip, n_runs, n_epis
         return Interval(mean=point, low=math.nan, high=math.nan, n_runs=n_runs, n_episodes=n_episodes, level=level,
                         method=Method.NONE)  # fmt: skip
     low, high = (float(b) for b in est.bounds(level, clip))
-    if float(est.var) <= 0 and float(est.floor_var) <= 0:
+    if high - low <= 1e-12:  # no spread in the data (up to rounding)
         method = Method.EXACT
     return Interval(mean=float(est.mean), low=low, high=high, n_runs=n_runs, n_episodes=n_episodes, level=level,
                     df=float(est.df), se=math.sqrt(max(float(est.var), float(est.floor_var), 0.0)),
