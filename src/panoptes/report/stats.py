@@ -7,19 +7,20 @@ that mean has three parts (Cornfield & Tukey's crossed random-effects model):
 
     var(mean) = σ²_seed / R + σ²_scene / E + σ²_residual / (R·E)
 
-Each part is estimated from the table's mean squares (two-way ANOVA), a part that comes out negative
-counts as zero, and the interval is a t interval with Satterthwaite's degrees of freedom. When the
-training seeds disagree that is close to a t interval over the R seed means (df = R − 1, the remedy
-Colas et al. 2018 give for few seeds); when the scenes differ more than the seeds it gains the
-scenes' degrees of freedom. A percentile bootstrap over three training runs is too narrow (its
+Each part is estimated from the table's mean squares (two-way ANOVA): the seed and residual parts
+together are MS_runs/(R·E) with R − 1 df, the t interval over the R seed means (the remedy Colas et
+al. 2018 give for few seeds); the scene part is added when the scenes differ significantly (F test at
+``SCENE_PRETEST``), with Satterthwaite's df; and the interval is never narrower than the t interval
+over the seed means alone. A percentile bootstrap over three training runs is too narrow (its
 resampled spread is (R − 1)/R of the real one and it takes a handful of distinct values), which is why
 the report no longer uses one; ``python -m panoptes.report.calibration`` measures the coverage.
 
-The same model gives the paired difference of two cells on the same scenes (the scene main effect
-cancels, the variant × scene part does not), the probability of improvement (Agarwal et al. 2021's
-P(X > Y), here over paired episodes and both sides' training seeds: a three-way table of comparisons)
-and the smallest difference the protocol detects (a noncentral t power calculation on the same
-variance).
+The same model gives the paired difference of two cells on the same scenes (Welch over the seed
+means; the scene main effect cancels, the variant × scene part does not), the probability of
+improvement (Agarwal et al. 2021's P(X > Y), here over paired episodes and both sides' training
+seeds, with a Wilson-type interval) and the smallest difference the protocol detects (the paired
+interval's own rejection rate, simulated at the measured spread; ``detectable_difference`` is the
+textbook noncentral t formula).
 
 Cells that are not a crossed table fall back, and their ``Interval.method`` says how: one training run
 or a reference row that pools runs without training seeds (``pooled``) use a t interval over the
