@@ -116,9 +116,9 @@ def _fmt_diff(eps: list[RunEpisodes], base: list[RunEpisodes]) -> str:
     d = paired_difference(_runs(eps)[0], _runs(base)[0]) if eps and base else None
     if d is None:
         return "–"
-    note = "; episodes only" if d.method is Method.EPISODES else ""
+    note = ", episodes only" if d.method is Method.EPISODES else ", no interval" if d.method is Method.NONE else ""
     span = "" if d.method is Method.NONE else f" [{100 * d.low:+.1f}, {100 * d.high:+.1f}]"
-    return f"{100 * d.mean:+.1f}{span} ({d.n_runs} vs {len(base)} runs, {d.n_episodes} seeds{note})"
+    return f"{100 * d.mean:+.1f}{span} ({d.n_runs} vs {len(base)} runs, {d.n_episodes} seeds){note}"
 
 
 def _fmt_power(eps: list[RunEpisodes], base: list[RunEpisodes]) -> list[str]:
