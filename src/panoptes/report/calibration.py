@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=4000, help="constructed matrices per setting (default 4000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     a = p.parse_args(argv)
+    if a.trials < 2:
+        p.error(f"--trials must be at least 2, got {a.trials}")
     for k, s in enumerate(grid()):
         sys.stdout.write(json.dumps({"kind": "coverage", **coverage(s, trials=a.trials, seed=a.seed + k)}) + "\n")
     for k, (sd, ep, sc) in enumerate(itertools.product((0.05, 0.10, 0.20), (0.1, 0.2), (0.0, 0.05))):
