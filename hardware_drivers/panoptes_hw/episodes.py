@@ -51,9 +51,6 @@ class EpisodeStream:
         while self._inflight and self._inflight[0].done():
             self._inflight.popleft().result()  # surface writer errors now
 
-    def next_index(self) -> int:
-        return self.steps
-
     def finish(self, save: bool, info: dict[str, Any] | None = None) -> EpisodeEntry | None:
         """Commit the episode whole (``save``) or discard it; returns the entry when saved."""
         rec = self._recorder

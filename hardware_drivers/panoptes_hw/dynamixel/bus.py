@@ -88,10 +88,6 @@ class BlockReading:
     data: bytes
     error: int
 
-    @property
-    def alert(self) -> bool:
-        return bool(self.error & ALERT_BIT)
-
 
 def available_serial_ports() -> list[str]:
     """Stable names first (/dev/serial/by-id), then raw USB serial devices."""

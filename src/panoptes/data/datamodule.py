@@ -34,7 +34,7 @@ from panoptes.data.features import (
 from panoptes.data.plan import WindowSpec
 from panoptes.data.reader import EpisodeSource, episode_sources, iter_step_chunks
 from panoptes.data.statistics import NormalizerStats, check_robot, compute_statistics
-from panoptes.data.windows import ImageWindows, LoaderStats, PlannedWindows, WindowLoader
+from panoptes.data.windows import ImageWindows, PlannedWindows, WindowLoader
 from panoptes.data.writer import read_manifest
 from panoptes.errors import DataError
 from panoptes.observations import get_variant
@@ -130,15 +130,6 @@ class DemoDataModule(pl.LightningDataModule):
         """The episode ids a batch's ``episode`` indices refer to."""
         self._need_setup()
         return [s.episode_id for s in self._sources[split]]
-
-    @property
-    def train_stats(self) -> LoaderStats:
-        """Corruption counts of the last train epoch (data.skip_corrupt)."""
-        return self._loaders["train"].stats if "train" in self._loaders else LoaderStats()
-
-    @property
-    def val_stats(self) -> LoaderStats:
-        return self._loaders["val"].stats if "val" in self._loaders else LoaderStats()
 
     # ---- internals ----------------------------------------------------------------------------------
 

@@ -64,10 +64,6 @@ class DatasetReport:
             lines.append(f"... and {len(self.problems) - limit} more")
         return "\n  ".join([head, *lines])
 
-    def raise_for_problems(self) -> None:
-        if self.problems:
-            raise ValueError(self.summary())
-
 
 def validate_dataset(
     root: str | os.PathLike, robot: RobotDescription | None = None, *, decode: bool = True

@@ -52,10 +52,6 @@ def interleaved_to_column_major(ori: np.ndarray) -> np.ndarray:
     return ori[..., [0, 2, 4, 1, 3, 5]]
 
 
-class EpisodeRefused(ValueError):
-    pass
-
-
 @dataclass(kw_only=True)
 class ImportSettings:
     obs_hz: float = 10.0  # the rate the shards are written at

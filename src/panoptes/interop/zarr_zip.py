@@ -65,9 +65,6 @@ class ZarrZip:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def has_array(self, name: str) -> bool:
-        return f"{name}/.zarray" in self.names
-
     def arrays(self, group: str) -> list[str]:
         prefix = f"{group}/"
         return sorted(n[: -len("/.zarray")] for n in self.names if n.startswith(prefix) and n.endswith("/.zarray"))

@@ -52,10 +52,6 @@ class FaultStats:
     served_ages: list[float] = field(default_factory=list)  # how old the served frame really was
 
     @property
-    def dropped_fraction(self) -> float:
-        return self.dropped / self.steps if self.steps else 0.0
-
-    @property
     def delayed_fraction(self) -> float:
         return self.delayed / self.steps if self.steps else 0.0
 
