@@ -6,7 +6,15 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("panoptes_hw", reason="install the hardware package: pip install --no-deps -e hardware_drivers")
+# A broken or missing hardware package fails the suite: a skip here would make a broken install look
+# like a pass.
+try:
+    import panoptes_hw  # noqa: F401
+except ImportError as e:
+    raise ImportError(
+        f"tests/hw needs the hardware package panoptes_hw, which does not import ({e}). Install it with "
+        "`pip install --no-deps -e hardware_drivers` (`make install` does), or leave tests/hw out of the run."
+    ) from e
 
 from panoptes.robot import get_robot  # noqa: E402
 from panoptes_hw.cameras import CameraConfig, CameraRigConfig, FakeCameraConfig  # noqa: E402
