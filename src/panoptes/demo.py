@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "train_metrics": result.metrics,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(f"\ncheckpoint:   {result.checkpoint}")
+    print(f"\ncheckpoint:   {evaluated}  (the one evaluated above)")
     print(
         f"MLflow:       {args.mlflow_uri}, experiments 'panoptes-demo' (training run {result.mlflow_run_id}) and 'panoptes-demo-eval'"
     )
