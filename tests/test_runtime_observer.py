@@ -71,6 +71,25 @@ def test_invalid_camera_is_masked_or_blacked():
         assert not o["images"][0, -1, 1].any() and o["images"][0, -1, 0].all()
 
 
+def test_the_step_marks_masked_only_the_cameras_the_runtime_failed():
+    """In both blink modes ``masked`` is the runtime's own decision: a failed camera is masked, a valid
+    camera whose picture is all black (lying face down on the table) is not."""
+    for blink in ("mask", "black"):
+        clock, robot, obs = make(blink=blink, cameras=("a", "b", "c"))
+        robot.valid["a"] = False
+
+        def latest_frames(frames_of=robot.latest_frames):
+            frames = frames_of()
+            frames[1] = Frame(camera="b", timestamp=frames[1].timestamp, image=np.zeros((2, 2, 3), np.uint8),
+                              valid=True, seq=frames[1].seq)  # fmt: skip
+            return frames
+
+        robot.latest_frames = latest_frames
+        step = obs.sample()
+        assert step.masked.tolist() == [True, False, False], blink
+        assert not step.images[1].any()  # b really is black, and still not masked
+
+
 def test_frozen_camera_becomes_invalid_after_max_age():
     clock, robot, obs = make()
     robot.frozen.add("a")

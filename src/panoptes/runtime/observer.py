@@ -23,7 +23,8 @@ from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS, RuntimeObservation
 class ObservationStep:
     time: float
     images: np.ndarray  # (N_cam, H, W, 3) uint8
-    camera_valid: np.ndarray  # (N_cam,) bool
+    camera_valid: np.ndarray  # (N_cam,) bool: what the policy is told (all True in blink mode black)
+    masked: np.ndarray  # (N_cam,) bool: the cameras this step counted as failed, in either blink mode
     joints: np.ndarray  # (J,)
     frame_age: np.ndarray  # (N_cam,) seconds
 
@@ -85,6 +86,7 @@ class ObservationAssembler:
             time=now,
             images=np.stack(images) if images else np.zeros((0, 1, 1, 3), np.uint8),
             camera_valid=valid if self.blink_mode == "mask" else np.ones_like(valid),
+            masked=~valid,
             joints=np.asarray(state.position, dtype=np.float32),
             frame_age=age,
         )

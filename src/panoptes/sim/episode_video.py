@@ -17,7 +17,7 @@ from panoptes.data.schema import StepRecord
 from panoptes.runtime.observer import ObservationStep
 from panoptes.sim.env import SimRobot
 from panoptes.viz.episode import EpisodeVideo
-from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer, masked_from_images
+from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer
 
 TILE = 64
 
@@ -91,7 +91,7 @@ class SimEpisodeVideo:
         self.video.add(
             MosaicFrame(
                 time=step.time, cameras=list(cameras), images=step.images,
-                masked=masked_from_images(step.images, step.camera_valid), joints=step.joints,
+                masked=step.masked, joints=step.joints,
                 target=self.env.target, top_down=self._view(cameras), score=score, title=self.title,
             )
         )  # fmt: skip

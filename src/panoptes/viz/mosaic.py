@@ -199,12 +199,3 @@ def _mark_masked(img: np.ndarray, x: int, y: int, size: int) -> None:
     cv2.line(img, (x + size - 1, y), (x, y + size - 1), MASKED, 1, cv2.LINE_AA)
     cv2.rectangle(img, (x, y), (x + size - 1, y + size - 1), MASKED, 2)
     cv2.putText(img, "MASKED", (x + 4, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 90, 90), 1, cv2.LINE_AA)
-
-
-# Used by callers that only have one observation step's arrays.
-def masked_from_images(images: np.ndarray, camera_valid: np.ndarray) -> np.ndarray:
-    """A camera counts as masked when it was marked invalid, or (blink mode ``black``, where the runtime
-    marks it valid) when its image is all black: that is how the runtime hides a failed camera there."""
-    valid = np.asarray(camera_valid, bool)
-    black = ~np.asarray(images).reshape(len(valid), -1).any(axis=1)
-    return ~valid | black
