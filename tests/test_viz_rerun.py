@@ -36,6 +36,21 @@ def test_rerun_recording_verifies_and_holds_cameras_masks_and_joints(tmp_path):
     for joint in robot.joint_names:
         assert f"joints/{joint}/measured" in printed and f"joints/{joint}/action" in printed
     assert "Pinhole" in printed and "world/body" in printed
+    assert "EncodedImage" in printed  # the images go in as JPEG, not as raw pixels
+
+
+def test_a_folder_that_is_not_a_dataset_leaves_no_recording(tmp_path):
+    pytest.importorskip("rerun", reason="rerun-sdk is the optional extra `viz` (pip install 'panoptes[viz]')")
+    from panoptes.errors import UserError
+
+    (tmp_path / "not-a-dataset").mkdir()
+    out = tmp_path / "ep0.rrd"
+    args = _parser().parse_args(
+        ["data", "view", str(tmp_path / "not-a-dataset"), "--episode", "0", "--rerun", str(out)]
+    )
+    with pytest.raises(UserError, match="not a panoptes dataset"):
+        args.func(args)
+    assert not out.exists()
 
 
 def test_without_rerun_the_error_says_which_extra(tmp_path, monkeypatch):
