@@ -85,6 +85,10 @@ interop-check: $(STAMP) ## LeRobot's own library loads our export and its datase
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)
 	$(PANOPTES) bench all --threads $(or $(THREADS),1)
 
+.PHONY: results
+results: $(STAMP) ## Write docs/results.md from the result records (docs/results/*.jsonl; bench --record appends)
+	$(PANOPTES) bench report
+
 .PHONY: mlflow-ui
 mlflow-ui: $(STAMP) ## Open the MLflow UI on http://127.0.0.1:5000 for ./mlflow.db
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlflow.db --host 127.0.0.1 --port 5000

@@ -8,7 +8,7 @@ A figure is one JSON line on stdout::
 
 ``median`` with the interquartile range (``q1``, ``q3``) and ``min``/``max`` over ``repeats``;
 ``ratio`` compares it with the naive baseline measured in the same run (and with a published
-reference where there is one); ``target`` says what the issue asks and whether it is met. Progress goes
+reference where there is one); ``target`` says what is asked of the figure and whether it is met. Progress goes
 to stderr, so stdout stays machine-readable.
 
 Machines shared with other work are noisy: variants are timed **interleaved** (A, B, A, B, ...) so a
@@ -44,6 +44,7 @@ def log(message: str) -> None:
 
 
 CONTEND = 0  # set by the command line while --contend N processes run
+EMITTED: list[dict[str, Any]] | None = None  # set by the command line (--record): every figure emitted
 CONTEND_AFTER = 0.0  # seconds into the run they started (--contend-after)
 
 
@@ -220,6 +221,8 @@ def emit(figure: Figure, out=None) -> dict[str, Any]:
     """Print one JSON line for ``figure`` (stdout by default) and return the record."""
     record = figure.record()
     print(json.dumps(record), file=out or sys.stdout, flush=True)
+    if EMITTED is not None:
+        EMITTED.append(record)
     return record
 
 

@@ -1,14 +1,17 @@
-"""``panoptes bench inference|train|data|sim|fk|all``: benchmarks that print one JSON line per figure.
+"""``panoptes bench inference|train|data|sim|fk|all|report``: benchmarks that print one JSON line per figure.
 
 Each figure carries its median and spread over ``--repeats``, the machine, the threads and the
 configuration; ``--baseline`` adds the naive path, measured in the same run, and the ratio to it.
-``all`` runs the standard set (what ``make bench`` runs).
+``all`` runs the standard set (what ``make bench`` runs). ``--record`` appends the run's figures to the
+result records (``docs/results/``); ``report`` writes ``docs/results.md`` from them (``make results``).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
+import sys
 
 from panoptes.errors import ConfigError
 
@@ -49,7 +52,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     a = kinds.add_parser("all", help="the standard set: every bench, paper and cpu configurations, with baselines")
     a.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run, not figures to quote)")
     a.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    _record_argument(a)
     a.set_defaults(func=run_all)
+    r = kinds.add_parser("report", help="write docs/results.md from the result records in docs/results/*.jsonl")
+    r.add_argument("--results", default="docs/results", help="the folder of *.jsonl records (default docs/results)")
+    r.add_argument("--out", default="docs/results.md", help="the page to write (default docs/results.md)")
+    r.set_defaults(func=run_report)
+
+
+def _record_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const="docs/results/bench.jsonl",
+        default=None,
+        metavar="FILE.jsonl",
+        help="append this run's figures as result records (default file docs/results/bench.jsonl), with the "
+        "command, date, git commit, machine, load and whether the machine was quiet; then run `make results`",
+    )
 
 
 def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
@@ -77,6 +97,7 @@ def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
     p.add_argument(
         "--weights", default="random", help="encoder.weights (default random: speed does not depend on them)"
     )
+    _record_argument(p)
     p.add_argument("overrides", nargs="*", help="config overrides such as diffusion.inference_steps=8")
 
 
@@ -90,16 +111,61 @@ def _runner(module: str):
             raise ConfigError(f"--contend must be >= 0, got {args.contend}")
         if args.contend_after < 0:
             raise ConfigError(f"--contend-after must be >= 0, got {args.contend_after}")
-        with common.busy_processes(args.contend, delay_s=args.contend_after):
-            common.CONTEND, common.CONTEND_AFTER = args.contend, args.contend_after
-            try:
-                common.set_threads(args.threads)  # after the busy processes started: the free cores see them
-                importlib.import_module(module).run(args)
-            finally:
-                common.CONTEND, common.CONTEND_AFTER = 0, 0.0
+        if args.record and not args.record.endswith(".jsonl"):
+            raise ConfigError(f"--record takes a FILE.jsonl, got {args.record!r}; put --record after the overrides")
+        quiet = _quiet_now() if args.record else None  # before our own busy processes start
+        if args.record:
+            common.EMITTED = []
+        try:
+            with common.busy_processes(args.contend, delay_s=args.contend_after):
+                common.CONTEND, common.CONTEND_AFTER = args.contend, args.contend_after
+                try:
+                    common.set_threads(args.threads)  # after the busy processes started: the free cores see them
+                    importlib.import_module(module).run(args)
+                finally:
+                    common.CONTEND, common.CONTEND_AFTER = 0, 0.0
+            if args.record:
+                _append_records(args.record, common.EMITTED, quiet)
+        finally:
+            common.EMITTED = None
         return 0
 
     return run
+
+
+def _quiet_now() -> bool:
+    """Whether other processes leave this machine's CPUs alone now (``records.QUIET_OTHERS_CORES``)."""
+    from panoptes.bench import records
+
+    return records.others_cores() < records.QUIET_OTHERS_CORES
+
+
+def _command() -> str:
+    """The command that ran, as a user would type it, without ``--record``."""
+    argv = list(sys.argv[1:])
+    if "--record" in argv:
+        i = argv.index("--record")
+        del argv[i : i + (2 if i + 1 < len(argv) and argv[i + 1].endswith(".jsonl") else 1)]
+    argv = [a for a in argv if not a.startswith("--record=")]
+    return shlex.join(["panoptes", *argv])
+
+
+def _append_records(path: str, figures: list[dict], quiet: bool | None) -> None:
+    from panoptes.bench import records
+    from panoptes.bench.common import log
+
+    commit, command = records.git_commit(), _command()
+    recs = records.from_run(figures, command=command, commit=commit, quiet=quiet)
+    n = records.append(path, recs)
+    log(f"{n} record(s) appended to {path} (quiet machine: {quiet}); `make results` rewrites docs/results.md")
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from panoptes.bench import records
+
+    page = records.write_page(args.results, args.out)
+    print(f"wrote {page} from {args.results}/*.jsonl")
+    return 0
 
 
 def standard_set(quick: bool = False) -> list[list[str]]:
@@ -122,9 +188,10 @@ def run_all(args: argparse.Namespace) -> int:
 
     parser = build_parser()
     threads = ["--threads", str(args.threads)] if args.threads else []
+    record = ["--record", args.record] if args.record else []
     for argv in standard_set(args.quick):
         if argv[0] == "contention":  # each process chooses its threads from the free cores: the point
             threads = []
-        ns = parser.parse_args(["bench", *argv[:1], *threads, *argv[1:]])
+        ns = parser.parse_args(["bench", *argv[:1], *threads, *record, *argv[1:]])
         ns.func(ns)
     return 0
