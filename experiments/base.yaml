@@ -1,5 +1,5 @@
 # The paper's whole-body policy (RoboPanoptes, "Whole-body Visuomotor Policy"), with the authors'
-# released values where the paper is silent (see ../../shared/docs/robot.md, "Policy").
+# released values where the paper is silent (see docs/robot.md, "Policy").
 # Every experiment inherits this file and overrides only what differs.
 task: sweep
 robot: robopanoptes

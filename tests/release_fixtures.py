@@ -1,4 +1,4 @@
-"""Files in the RoboPanoptes release's formats, written from ../shared/docs/formats.md alone.
+"""Files in the RoboPanoptes release's formats, written from docs/formats.md alone.
 
 ``write_release_zarr`` writes a zarr v2 zip the way §1.2-1.6 describe it (stored entries, Blosc zstd
 joints, Blosc lz4 poses, per-frame JPEG XL images in BGR, ``meta/episode_ends``); the camera poses come
@@ -128,7 +128,7 @@ def write_release_zarr(path: Path, episodes) -> Path:
     return path
 
 
-# ---- the release's checkpoint (formats.md §2) ------------------------------------------------------------
+# ---- the release's checkpoint (docs/formats.md §2) ------------------------------------------------------------
 
 
 def release_state_dict(
@@ -144,7 +144,7 @@ def release_state_dict(
     J: int = 9,
     seed: int = 0,
 ) -> dict:
-    """A policy state dict with the key names and shapes of formats.md §2.4, random values."""
+    """A policy state dict with the key names and shapes of docs/formats.md §2.4, random values."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
@@ -215,7 +215,7 @@ def release_state_dict(
 
 
 def release_cfg(task: str = "sweep") -> dict:
-    """A resolved workspace cfg with the top-level keys of formats.md §2.2, in their order."""
+    """A resolved workspace cfg with the top-level keys of docs/formats.md §2.2, in their order."""
     cams = {f"camera{i}_rgb": {"shape": [3, 224, 224], "type": "rgb", "horizon": 2} for i in range(21)}
     low = {"joint_pos": [9], "camera_pos": [21, 3], "camera_ori": [21, 6]}
     shape_meta = {"obs": cams | {k: {"shape": v, "horizon": 2} for k, v in low.items()}, "action": {"shape": [9]}}

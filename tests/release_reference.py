@@ -1,4 +1,4 @@
-"""The release's forward pass re-derived from formats.md §2.4-2.6 on its raw state dict, independently
+"""The release's forward pass re-derived from docs/formats.md §2.4-2.6 on its raw state dict, independently
 of ``panoptes.policy.release``: images stacked per ``camera{i}_rgb`` key in sorted-key order with time
 inside, poses flattened time-major, the time token appended last, ``cond_pos_emb`` on all 45, torch's
 decoder, diffusers' DDIM. Inputs are what the release's policy took: BGR float images in [0, 1], servo

@@ -1,4 +1,4 @@
-"""Importing the release's checkpoint: a file in its layout (formats.md §2), built by these tests with
+"""Importing the release's checkpoint: a file in its layout (docs/formats.md §2), built by these tests with
 torch.save + dill + OmegaConf; a restricted unpickler; every key accounted for; the forward pass
 against an independent re-derivation of the release's (tests/release_reference.py)."""
 

@@ -1,4 +1,4 @@
-"""LeRobotDataset v3 out and back in (formats.md §3): real parquet, real H.264 through PyAV."""
+"""LeRobotDataset v3 out and back in (docs/formats.md §3): real parquet, real H.264 through PyAV."""
 
 from __future__ import annotations
 

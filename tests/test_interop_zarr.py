@@ -1,4 +1,4 @@
-"""Importing the RoboPanoptes release's .zarr.zip: fixtures written from formats.md (§1), real files."""
+"""Importing the RoboPanoptes release's .zarr.zip: fixtures written from docs/formats.md (§1), real files."""
 
 from __future__ import annotations
 

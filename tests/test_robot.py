@@ -1,4 +1,4 @@
-"""Robot description and forward kinematics against robot.md's tables and an independent computation."""
+"""Robot description and forward kinematics against docs/robot.md's tables and an independent computation."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ import torch
 from panoptes.robot import get_robot
 from panoptes.robot.kinematics import CameraKinematics, rotation_from_6d, rotation_to_6d
 
-# robot.md, "Camera frames at the home pose": policy index, position, R rows.
+# docs/robot.md, "Camera frames at the home pose": policy index, position, R rows.
 HOME_TABLE = """
 -0.0020 0 0.4347 | -1 0 0; 0 1 0; 0 0 -1
 0.0181 -0.0085 0.4300 | 0.0000 0.8870 -0.4617; -1.0000 0.0000 0.0000; 0.0000 0.4617 0.8870
@@ -31,7 +31,7 @@ HOME_TABLE = """
 -0.0086 0.0184 0.1506 | 1 0 0; 0 0 -1; 0 1 0
 0.0086 0.0184 0.0556 | 1 0 0; 0 0 -1; 0 1 0
 """
-# robot.md joint table: anchor height, world axis at home.
+# docs/robot.md joint table: anchor height, world axis at home.
 JOINTS = [(0.0305 + 0.0475 * i, (1, 0, 0) if i % 2 == 0 else (0, -1, 0)) for i in range(9)]
 
 

@@ -1,6 +1,6 @@
 """Observation variants: which cameras a policy sees, and where their poses come from.
 
-The paper's baselines (robot.md): whole-body (21 body cameras), head (the tip camera), neck (four
+The paper's baselines (docs/robot.md): whole-body (21 body cameras), head (the tip camera), neck (four
 cameras) and top-down (one static external camera). For ``neck`` the paper does not say which four;
 we use the four head cameras around the lower part of the head (front, back, left, right), the ring
 just above the last joint, which is what "neck" most plausibly names on a snake whose tip is its head.

@@ -18,7 +18,7 @@ def test_example_configs_load_and_fit_the_robot(name, robot):
     cfg.check(robot)
     assert [c.name for c in cfg.cameras.devices] == [c.name for c in robot.body_cameras]  # policy order
     flipped = [i for i, c in enumerate(cfg.cameras.devices) if c.rotate_180]
-    assert flipped == [5, 7, 10, 12, 14, 16, 17, 19]  # the eight cameras mounted upside down (robot.md)
+    assert flipped == [5, 7, 10, 12, 14, 16, 17, 19]  # the eight cameras mounted upside down (docs/robot.md)
     assert cfg.follower.baudrate == 4_000_000 and cfg.follower.operating_mode == 5
     assert Path(cfg.follower.calibration).is_absolute()  # resolved against the config's folder
 

@@ -3,7 +3,7 @@
     PYTHONPATH=src:tests python tests/interop/bench_interop.py [--frames 60] [--sim-seconds 4]
 
 1. ``import robopanoptes-zarr`` throughput at the release's geometry (21 cameras, 224x224 JPEG XL,
-   30 Hz), written from formats.md by tests/release_fixtures.py; frames/s of imported steps, at 30 Hz
+   30 Hz), written from docs/formats.md by tests/release_fixtures.py; frames/s of imported steps, at 30 Hz
    (every step) and resampled to 10 Hz; and the pose disagreement on that fixture.
 2. LeRobot round trip PSNR on simulator-rendered frames (``sim collect``, 21 cameras), at the
    export's default quality (H.264, crf 18), against the frames in the source shards.

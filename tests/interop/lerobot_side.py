@@ -29,7 +29,7 @@ def load(root: Path) -> None:
     import pyarrow.parquet as pq
 
     LeRobotDataset = _dataset_class()
-    # torchcodec needs system FFmpeg 4-7 libraries (formats.md §3.7); PyAV carries its own.
+    # torchcodec needs system FFmpeg 4-7 libraries (docs/formats.md §3.7); PyAV carries its own.
     ds = LeRobotDataset("panoptes/export", root=root, video_backend=os.environ.get("LEROBOT_VIDEO_BACKEND", "pyav"))
     info = json.loads((root / "meta/info.json").read_text())
     assert len(ds) == info["total_frames"], (len(ds), info["total_frames"])

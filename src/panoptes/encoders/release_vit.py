@@ -1,7 +1,7 @@
 """The RoboPanoptes release's image encoder, for running the authors' weights (``policy.arch:
 robopanoptes-release``).
 
-``release-vit-b16`` is timm's ``vit_base_patch16_clip_224`` (formats.md §2.4): patch 16, 12 blocks,
+``release-vit-b16`` is timm's ``vit_base_patch16_clip_224`` (docs/formats.md §2.4): patch 16, 12 blocks,
 pre-norm, **exact GELU** (not CLIP's QuickGELU), no patch bias; the feature is the class token after
 the final norm. The release fed it **BGR** frames normalised with **ImageNet** mean/std (§1.4, §2.6),
 so the spec says exactly that: the weights were trained on those inputs. ``release-vit-tiny`` is the

@@ -1,4 +1,4 @@
-"""LeRobotDataset v3.0 (formats.md §3): its layout, ``lerobot_info``, ``validate_lerobot`` and
+"""LeRobotDataset v3.0 (docs/formats.md §3): its layout, ``lerobot_info``, ``validate_lerobot`` and
 ``import_lerobot`` (export is ``panoptes.interop.lerobot_export``).
 
 Import maps features to panoptes through the robot description: camera ``observation.images.<name>``

@@ -1,4 +1,4 @@
-"""Write a panoptes dataset as a LeRobotDataset v3.0 (formats.md §3).
+"""Write a panoptes dataset as a LeRobotDataset v3.0 (docs/formats.md §3).
 
 Features: ``observation.state`` and ``action`` (float32, the joints in model radians, named by the
 robot's joints), ``observation.camera_pose`` (float32, N_cam x 9: position and the column-major 6-D

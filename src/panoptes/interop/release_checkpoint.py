@@ -1,6 +1,6 @@
 """Import the RoboPanoptes release's workspace checkpoint (``sweep.ckpt``) as a panoptes checkpoint.
 
-The file is a ``torch.save`` zip written with ``pickle_module=dill`` (formats.md §2.1-2.3) holding
+The file is a ``torch.save`` zip written with ``pickle_module=dill`` (docs/formats.md §2.1-2.3) holding
 ``cfg`` (an OmegaConf DictConfig), ``state_dicts`` (``model``, ``ema_model``) and ``pickles``.
 
 **No arbitrary code runs while reading it.** ``RestrictedUnpickler`` resolves only the globals listed
@@ -281,7 +281,7 @@ def experiment_for(
     heads = _find(ckpt.cfg, ("n_head", "n_heads", "num_heads", "nhead"))
     if heads is None:
         heads = 8
-        notes.append("cfg names no decoder head count: using 8 (robot.md, the release's setting)")
+        notes.append("cfg names no decoder head count: using 8 (docs/robot.md, the release's setting)")
     encoder = {768: "release-vit-b16", 48: "release-vit-tiny"}.get(int(vit_width))
     if encoder is None:
         raise ReleaseCheckpointError(f"{ckpt.path}: a {vit_width}-wide ViT is not one panoptes builds (768: ViT-B/16)")

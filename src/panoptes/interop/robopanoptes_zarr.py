@@ -1,6 +1,6 @@
 """Import the RoboPanoptes release's processed datasets (``sweep.zarr.zip`` & co) into panoptes shards.
 
-The source is a diffusion_policy ReplayBuffer in a zarr v2 zip (``../shared/docs/formats.md`` §1):
+The source is a diffusion_policy ReplayBuffer in a zarr v2 zip (``docs/formats.md`` §1):
 ``data/camera{i}_rgb`` (N, H, W, 3) uint8 JPEG XL, **BGR**, already rotated where the mount is upside
 down; ``data/joint_pos`` and ``data/action`` (N, 9) servo radians (model = servo - pi);
 ``data/camera_pos`` (N, 21, 3) and ``data/camera_ori`` (N, 21, 6) from the authors' MuJoCo model, the
@@ -39,8 +39,8 @@ from panoptes.policy.release import RELEASE_CAMERAS
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import CameraKinematics, rotation_from_6d
 
-RELEASE_HZ = 30.0  # teleop/run_env.py control_rate (formats.md §1.7)
-SERVO_OFFSET = math.pi  # model angle = servo angle - pi (formats.md §1.5)
+RELEASE_HZ = 30.0  # teleop/run_env.py control_rate (docs/formats.md §1.7)
+SERVO_OFFSET = math.pi  # model angle = servo angle - pi (docs/formats.md §1.5)
 
 
 def release_image_key(i: int) -> str:
@@ -323,4 +323,4 @@ def _image(job: tuple[ReleaseDataset, int, int, int, int]) -> np.ndarray:
         bgr = ds.arrays[name].read(start + row, start + row + 1)[0]
     except ZarrFormatError as err:
         raise ZarrFormatError(f"episode {k} step {row}: {err}") from err
-    return np.ascontiguousarray(bgr[..., ::-1])  # the release stored OpenCV's BGR (formats.md §1.4)
+    return np.ascontiguousarray(bgr[..., ::-1])  # the release stored OpenCV's BGR (docs/formats.md §1.4)

@@ -1,7 +1,7 @@
 """``ReleasePolicy``: the RoboPanoptes release's network, so the authors' weights run in panoptes.
 
 Registered as ``policy.arch: robopanoptes-release`` (``panoptes.policy.archs``). It reproduces the
-released ``DiffusionTransformerTimmPolicy`` as formats.md §2.4-2.6 describe it, defects included,
+released ``DiffusionTransformerTimmPolicy`` as docs/formats.md §2.4-2.6 describe it, defects included,
 because the weights were trained with them:
 
 - **Inputs as trained:** BGR frames, ImageNet mean/std (the ``release-vit-b16`` encoder's spec); joints
@@ -20,8 +20,8 @@ because the weights were trained with them:
   release's blink training showed it, with its pose kept; nothing is masked (the release had no mask).
 
 How the equivalence was verified (tests/test_interop_checkpoint.py): a checkpoint is built in the
-release's layout from formats.md's key table (random values; torch.save with dill, an OmegaConf cfg) and
-imported; an independent re-derivation of the release's forward pass from formats.md
+release's layout from docs/formats.md's key table (random values; torch.save with dill, an OmegaConf cfg) and
+imported; an independent re-derivation of the release's forward pass from docs/formats.md
 (tests/release_reference.py: images stacked per ``camera{i}_rgb`` key in sorted order with time inside, a
 fresh timm ViT and torch decoder loaded from the raw release keys, the time token appended last, MuJoCo's
 camera poses in the stored interleaved layout, diffusers' DDIM) gets the release's inputs (BGR floats,
@@ -52,12 +52,12 @@ from panoptes.policy.transformer import DiffusionTransformer
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.kinematics import CameraKinematics
 
-SERVO_OFFSET = math.pi  # servo angle = model angle + pi (formats.md §1.5)
-RELEASE_ACTION = "action"  # not a key: the release normaliser's name (formats.md §2.4), not panoptes.keys.ACTION
+SERVO_OFFSET = math.pi  # servo angle = model angle + pi (docs/formats.md §1.5)
+RELEASE_ACTION = "action"  # not a key: the release normaliser's name (docs/formats.md §2.4), not panoptes.keys.ACTION
 TO_INTERLEAVED = [0, 3, 1, 4, 2, 5]  # ours [R00, R10, R20, R01, R11, R21] -> release [R00, R01, R10, R11, R20, R21]
 
 
-# The release's camera{i}_rgb -> camera name (formats.md §1.4: stored index = robot.md policy index).
+# The release's camera{i}_rgb -> camera name (docs/formats.md §1.4: stored index = docs/robot.md policy index).
 RELEASE_CAMERAS: tuple[str, ...] = (
     *("head_tip", "head_front", "head_back", "head_left", "head_right"),
     *("link8_side1", "link6_side1", "link4_side1", "link2_side1"),
@@ -77,7 +77,7 @@ def lexicographic_camera_order(n: int) -> list[int]:
 
 
 def normalizer_dims(n_joints: int, n_cameras: int) -> dict[str, int]:
-    """The release normaliser's keys, in its order, with their flat widths (formats.md §2.4)."""
+    """The release normaliser's keys, in its order, with their flat widths (docs/formats.md §2.4)."""
     dims = {RELEASE_ACTION: n_joints, "joint_pos": n_joints, "camera_pos": 3 * n_cameras, "camera_ori": 6 * n_cameras}
     return dims | {image_key(i): 1 for i in range(n_cameras)}
 

@@ -1,6 +1,6 @@
 """The RoboPanoptes description: 9 joints, 21 body cameras and one external top-down camera.
 
-The numbers are data: ``layouts/robopanoptes.yaml`` (from shared/docs/robot.md). This module only
+The numbers are data: ``layouts/robopanoptes.yaml`` (from docs/robot.md). This module only
 registers that file under the name ``robopanoptes``.
 """
 

@@ -1,5 +1,5 @@
 # RoboPanoptes: 9 revolute joints, 21 body cameras and one external top-down camera.
-# Numbers from shared/docs/robot.md (joint table and camera table at the home pose, policy order).
+# Numbers from docs/robot.md (joint table and camera table at the home pose, policy order).
 # Everything at the home pose (all joints 0 rad), base frame, metres; the format is in
 # src/panoptes/robot/layout.py. Joints are 4.75 cm apart from 3.05 cm above the base, axes alternating
 # x / -y. Side cameras sit 2.51 cm above the joint they ride on, 1.84 cm off the centre line.
