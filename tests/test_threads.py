@@ -1,4 +1,4 @@
-"""Thread counts from the free cores, changed with the load (``panoptes.threads``, issue 15).
+"""Thread counts from the free cores, changed with the load (``panoptes.threads``).
 
 The OpenMP checks run in fresh interpreters: the wait policy is read when torch loads OpenMP."""
 
@@ -118,8 +118,8 @@ def test_omp_num_threads_wins_over_the_free_cores():
 
 
 def test_importing_panoptes_leaves_the_openmp_wait_policy_to_the_user():
-    # session 3 defaulted it to PASSIVE: 30 % slower training on a quiet machine; the thread count
-    # follows the load instead (``govern``)
+    # a PASSIVE default made training about 30 % slower on a quiet machine (docs/lessons.md);
+    # the thread count follows the load instead (``govern``)
     code = "import os, panoptes, torch; print(os.environ.get('OMP_WAIT_POLICY', '-'))"
     assert python(code) == "-"
     assert python(code, OMP_WAIT_POLICY="PASSIVE") == "PASSIVE"

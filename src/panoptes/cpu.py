@@ -2,7 +2,7 @@
 
 bf16 matrix products are only fast on CPUs with bf16 matrix hardware: AMX-BF16 tiles (Intel Sapphire
 Rapids and later). Elsewhere torch falls back to a slow path: on an AMD EPYC with AVX2 only, a
-1024² bf16 matmul ran at 0.95 GFLOP/s against 141 GFLOP/s in fp32 (session 4), so a bf16 feature
+1024² bf16 matmul ran at 0.95 GFLOP/s against 141 GFLOP/s in fp32 (docs/lessons.md), so a bf16 feature
 cache there built at 17 images/s instead of hundreds. ``auto`` precisions use bf16 only where this
 says so.
 """

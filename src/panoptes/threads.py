@@ -1,13 +1,12 @@
 """How many threads torch uses, chosen from the cores that are actually free, and changed while a
 long stage runs when another process takes a core or gives one back.
 
-Facts measured on a 2-core machine with one core kept busy by another process (issue 15): two torch
-threads ran training 5x slower than on a quiet machine, one thread only 1.2x slower. An OpenMP
-worker whose core is taken holds every barrier up, and GNU OpenMP's workers spin for a while
-(``GOMP_SPINCOUNT``, about 3 ms by default) before they sleep. Making them sleep at once
-(``OMP_WAIT_POLICY=PASSIVE``, session 3's default) kept contended training at 0.64x of the best quiet
-speed but cost about 30 % on a quiet machine (``make demo`` went from 21.5 to 33.7 min). So the wait
-policy is left to OpenMP (the user may still set it), and the thread count follows the load instead:
+On a 2-core machine with one core kept busy by another process, two torch threads ran training
+several times slower than on a quiet machine, one thread only a little slower. An OpenMP worker whose
+core is taken holds every barrier up, and GNU OpenMP's workers spin for a while (``GOMP_SPINCOUNT``)
+before they sleep. Making them sleep at once (``OMP_WAIT_POLICY=PASSIVE``) helps the contended case
+but costs about 30 % on a quiet machine (docs/lessons.md). So the wait policy is left to OpenMP (the
+user may still set it), and the thread count follows the load instead:
 
 - ``configure(n)`` sets torch's thread count: ``n`` when given (``--threads``), else
   ``OMP_NUM_THREADS`` when set (torch already honours it; we leave it), else the free cores:

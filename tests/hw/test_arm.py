@@ -183,7 +183,7 @@ def test_reboot_and_resume_never_jumps_to_a_stale_goal(chain, robot, sysfs):
 def test_approach_arrives_at_a_fast_moving_target_but_a_blocked_joint_still_times_out(chain, robot, sysfs):
     """A follower trails a moving leader by a few control ticks, so the arrival check allows what the
     target moved in those ticks (a fixed 0.03 rad failed whenever the leader moved fast or a loaded
-    machine stretched a tick: the CI failure of session 3). A joint held by a hand never arrives."""
+    machine stretched a tick: a CI failure once). A joint held by a hand never arrives."""
     clock = MonotonicClock()
     t0 = time.monotonic()
 

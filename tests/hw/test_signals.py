@@ -1,4 +1,4 @@
-"""Torque off on every exit, whatever moment the signal lands (issue 9, section 1).
+"""Torque off on every exit, whatever moment the signal lands.
 
 A subprocess runs the teleop loop (leader, follower, recording) against two emulated chains this
 process owns. SIGINT and SIGTERM arrive at random moments, some steered inside a sync read (the

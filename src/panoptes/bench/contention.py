@@ -13,7 +13,7 @@ experiment):
 - ``collect``: scripted-expert collection, episodes/min (``bench sim --skip step,eval``).
 
 One figure per workload: the contended medians, with ``ratio.vs_quiet`` (contended throughput over
-quiet throughput; for the chunk, quiet time over contended time) and the issue's target (>= 0.6).
+quiet throughput; for the chunk, quiet time over contended time) and the target (>= 0.6).
 "quiet" means without our busy processes: on a machine other work shares, it is not quiet, so each
 figure carries the load averages seen.
 """
@@ -30,7 +30,7 @@ from typing import Any
 
 from panoptes.bench.common import Figure, emit, log, target
 
-TARGET_VS_QUIET = 0.6  # issue 15: with one core busy, at least 0.6x of the quiet throughput
+TARGET_VS_QUIET = 0.6  # with one core busy, at least 0.6x of the quiet throughput
 WORKLOADS = ("train", "chunk", "collect")
 
 # workload -> (bench argv after the subcommand, [(figure, variant, name, higher_is_better)])

@@ -27,7 +27,7 @@ from panoptes.bench.common import Figure, emit, interleaved, log, measured, targ
 from panoptes.bench.workloads import bench_config, config_summary
 from panoptes.keys import ACTION
 
-TARGET_FRACTION = 0.8  # issue 5: the loader reaches >= 80 % of the raw decode loop's rate
+TARGET_FRACTION = 0.8  # the loader reaches >= 80 % of the raw decode loop's rate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -28,9 +28,9 @@ from panoptes.bench.workloads import (
     is_paper_config,
 )
 
-PAPER_TARGET_S = 2.3  # issue 5: paper configuration on this CPU, >= 4x faster than the 9.2 s reference
-LOOP_TARGET_S = 0.5  # issue 15: paper configuration, prefetch plus chunk call, on this CPU
-CPU_TARGET_S = 0.1  # issue 5: the cpu experiment, so a 10 Hz loop is possible on 2 cores
+PAPER_TARGET_S = 2.3  # paper configuration on a 2-core CPU, >= 4x faster than the 9.2 s reference
+LOOP_TARGET_S = 0.5  # paper configuration, prefetch plus chunk call, on a 2-core CPU
+CPU_TARGET_S = 0.1  # the cpu experiment, so a 10 Hz loop is possible on 2 cores
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--unprepared",
         action="store_true",
-        help="also the engine without its prepared bf16 encoder (autocast over the fp32 encoder, issue 5's)",
+        help="also the engine without its prepared bf16 encoder (autocast over the fp32 encoder, as it was first built)",
     )
     p.add_argument(
         "--loop",
@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def stored_reference(value: float, ratio: float) -> dict[str, Any]:
-    """A published figure stored in the code (``workloads.REFERENCE``, measured in issue 5 on another
+    """A published figure stored in the code (``workloads.REFERENCE``, measured on another
     day): context, never the headline; the same-run baseline (``--baseline``) is."""
     return {"value": value, "ratio": round(ratio, 3), "note": "stored reference, not measured in this run"}
 
@@ -245,9 +245,7 @@ def loop_figures(args, cfg, policy, robot, engines, frame_hw, config) -> list[di
         for figure, samples in (("loop_critical_s", crit), ("loop_total_s", total)):
             tgt = None
             if is_paper_config(cfg) and args.batch == 1:
-                tgt = target(
-                    LOOP_TARGET_S, median(samples), what="issue 15: one paper-config chunk <= 0.5 s, prefetch counted"
-                )
+                tgt = target(LOOP_TARGET_S, median(samples), what="one paper-config chunk <= 0.5 s, prefetch counted")
             records.append(
                 emit(
                     Figure(

@@ -26,7 +26,7 @@ from typing import Any
 from panoptes.bench.common import Figure, emit, interleaved, log, target
 from panoptes.bench.workloads import bench_config, build_policy, config_summary
 
-TARGET_STEP_S = 0.070  # issue 5: one control step rendering 21 cameras at 96x96 (rendering alone ~58 ms)
+TARGET_STEP_S = 0.070  # one control step rendering 21 cameras at 96x96 (rendering alone ~58 ms)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -31,7 +31,7 @@ from panoptes import threads
 from panoptes.bench.common import Figure, emit, log, measured, target
 from panoptes.bench.workloads import REFERENCE, bench_config, config_summary, is_paper_config
 
-TARGET_VS_REFERENCE = 30.0  # issue 5: >= 30x the reference's samples/s with the cache, paper configuration
+TARGET_VS_REFERENCE = 30.0  # >= 30x the reference's samples/s with the cache, paper configuration
 EPISODE_STEPS = 40  # longest generated episode; shorter when fewer windows are needed
 
 

@@ -89,7 +89,7 @@ def as_tensors(obs: dict[str, np.ndarray]) -> dict[str, Any]:
 
 @dataclass(frozen=True, kw_only=True)
 class Reference:
-    """The authors' released code, paper configuration, fp32, random ViT weights, the 2-core CPU (issue 5)."""
+    """The authors' released code, paper configuration, fp32, random ViT weights, on a 2-core CPU."""
 
     chunk_s: float = 9.2  # one predict_action: 42 images through the ViT every call, jitter at inference too
     vit_s: float = 7.8
