@@ -7,7 +7,7 @@ PY       := $(VENV)/bin/python
 PIP      := $(PY) -m pip
 PANOPTES := $(VENV)/bin/panoptes
 STAMP    := $(VENV)/.installed
-# Every install step uses the one constraints file (torch/torchvision pair, see README "Installing").
+# Every install step uses the one constraints file (torch/torchvision pair, see docs/install.md).
 PIPC     := $(PIP) install -c constraints.txt
 APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgl1
 export MUJOCO_GL ?= egl

@@ -1,6 +1,6 @@
 """Smoke test of every ``panoptes bench`` subcommand at tiny sizes: each prints valid JSON figure lines
 with the median, spread, repeats, machine, threads and configuration, and the baseline where asked.
-Real figures come from the commands themselves (README, Benchmarks), never from tests."""
+Real figures come from the commands themselves (docs/benchmarks.md), never from tests."""
 
 from __future__ import annotations
 

@@ -41,7 +41,7 @@ BENCHES = {
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    bench = sub.add_parser("bench", help="benchmarks: one JSON line per figure (see README, Benchmarks)")
+    bench = sub.add_parser("bench", help="benchmarks: one JSON line per figure (see docs/benchmarks.md)")
     kinds = bench.add_subparsers(dest="bench_command", metavar="BENCH")
     kinds.required = True
     for name, (module, help_text, experiment, repeats) in BENCHES.items():
@@ -169,7 +169,7 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def standard_set(quick: bool = False) -> list[list[str]]:
-    """The argument lists ``bench all`` runs, in order (also what the README table quotes)."""
+    """The argument lists ``bench all`` runs, in order (what docs/benchmarks.md lists)."""
     r = lambda n: ["--repeats", "2" if quick else str(n)]  # noqa: E731
     return [
         ["inference", "--experiment", PAPER, "--baseline", "--memory", "--compile", "encoder", *r(5)],
