@@ -1,7 +1,8 @@
 """The results page and the figures the docs quote: nothing typed by hand.
 
 - ``docs/results.md`` is exactly what ``panoptes bench report`` generates from ``docs/results/*.jsonl``.
-- Every figure ``README.md`` and ``docs/lessons.md`` give is among the records. What counts as a figure:
+- Every figure ``README.md``, ``docs/lessons.md``, ``docs/ablation-cost.md`` and ``docs/benchmarks.md``
+  give is among the records. What counts as a figure:
   1. a number written with a unit of measurement (or a list of numbers sharing one: "90.8 and 115.0
      samples/s"): min, h, s, ms, GB, MB, %, x or ×, rad, and the rates steps/s, samples/s, images/s,
      frames/s, episodes/min, GFLOP/s (settings are written another way:
@@ -90,7 +91,7 @@ def test_the_results_page_is_what_the_records_generate():
     assert page == records.render(recs), "docs/results.md is stale: run `make results` and commit it"
 
 
-@pytest.mark.parametrize("doc", ["README.md", "docs/lessons.md"])
+@pytest.mark.parametrize("doc", ["README.md", "docs/lessons.md", "docs/ablation-cost.md", "docs/benchmarks.md"])
 def test_every_figure_the_docs_give_is_a_record(doc):
     recs = records.read_all(ROOT / "docs" / "results")
     text = (ROOT / doc).read_text(encoding="utf-8")
