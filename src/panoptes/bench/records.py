@@ -142,7 +142,8 @@ def load_avg() -> str:
 def from_bench(
     fig: dict[str, Any], *, command: str, commit: str, quiet: bool | None, date: str | None = None
 ) -> Record:
-    """The record of one ``panoptes bench`` JSON line (``panoptes.bench.common.Figure.record()``)."""
+    """The record of one ``panoptes bench`` JSON line (``panoptes.bench.common.Figure.record()``) that
+    this process just measured."""
     m = fig.get("machine", {})
     name = f"bench {fig['bench']}: {fig['figure']}" + (f" ({fig['variant']})" if fig.get("variant") else "")
     tgt = fig.get("target") or {}
@@ -160,8 +161,7 @@ def from_bench(
         command=command,
         date=date or dt.date.today().isoformat(),
         commit=commit,
-        machine=Machine(cpu=m.get("cpu") or UNKNOWN, amx=m.get("amx_bf16"), cores=m.get("cores_usable"),
-                        threads=fig.get("threads")),  # fmt: skip
+        machine=machine(threads=fig.get("threads")),  # this machine: --record runs where the bench ran
         load_avg=f"{m['load_avg_1min']:.2f}" if m.get("load_avg_1min") is not None else UNKNOWN,
         quiet=quiet,
         target=target,
