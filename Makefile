@@ -7,7 +7,7 @@ PY       := $(VENV)/bin/python
 PIP      := $(PY) -m pip
 PANOPTES := $(VENV)/bin/panoptes
 STAMP    := $(VENV)/.installed
-# Every install step uses the one constraints file (torch/torchvision pair, see README "Installing").
+# Every install step uses the one constraints file (torch/torchvision pair, see docs/install.md).
 PIPC     := $(PIP) install -c constraints.txt
 APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgl1
 export MUJOCO_GL ?= egl
@@ -84,6 +84,10 @@ interop-check: $(STAMP) ## LeRobot's own library loads our export and its datase
 .PHONY: bench
 bench: $(STAMP) ## Print the benchmark figures (JSON lines)
 	$(PANOPTES) bench all --threads $(or $(THREADS),1)
+
+.PHONY: results
+results: $(STAMP) ## Write docs/results.md from the result records (docs/results/*.jsonl; bench --record appends)
+	$(PANOPTES) bench report
 
 .PHONY: mlflow-ui
 mlflow-ui: $(STAMP) ## Open the MLflow UI on http://127.0.0.1:5000 for ./mlflow.db
