@@ -64,6 +64,7 @@ def test_a_ledger_of_another_protocol_is_refused_naming_what_differs(tmp_path):
     book = Ledger(root=tmp_path)
     book.check_protocol(PROTOCOL)
     book.check_protocol(dict(PROTOCOL))  # the same: fine
+    book.write(record("whole_body", 0, [1.0, 0.5]))  # a trained cell binds the training settings too
     with pytest.raises(LedgerError, match=r"compute_rule: ledger 'equal steps \(2400\)', now 'equal steps \(4800\)'"):
         book.check_protocol({**PROTOCOL, "compute_rule": "equal steps (4800)"})
 
@@ -79,3 +80,19 @@ def test_the_budget_is_the_smallest_within_one_standard_error_of_the_best():
     choice = choose_budget(history)
     assert choice["best_steps"] == 4800 and choice["steps"] == 2400  # 0.65 is within one SE of 0.68
     assert [p["steps"] for p in choice["curve"]] == [1200, 2400, 3600, 4800]
+
+
+def test_the_training_settings_bind_only_once_a_trained_cell_is_recorded(tmp_path):
+    """The reference rows train nothing: they may be recorded before the budget pilot chose the budget."""
+    book = Ledger(root=tmp_path)
+    book.check_protocol(PROTOCOL)
+    book.write(record("expert", None, [0.8, 0.7]))
+    said = book.check_protocol({**PROTOCOL, "compute_rule": "equal steps (3600)"})
+    assert "no trained cell yet" in said and book.protocol()["compute_rule"] == "equal steps (3600)"
+    book.write(record("whole_body", 0, [1.0, 0.5]))
+    with pytest.raises(LedgerError, match="compute_rule"):
+        book.check_protocol({**PROTOCOL, "compute_rule": "equal steps (2400)"})
+    with pytest.raises(LedgerError, match="sim_task"):  # the shared settings bind from the start
+        Ledger(root=tmp_path / "other").check_protocol(PROTOCOL) or Ledger(root=tmp_path / "other").check_protocol(
+            {**PROTOCOL, "sim_task": "sweep-easy"}
+        )

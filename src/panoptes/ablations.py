@@ -121,6 +121,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "docs/results/<task>-matrix); a cell recorded there is skipped on any machine")  # fmt: skip
     p.add_argument("--rerun", nargs="+", default=[], metavar="CELL",
                    help="run these cells again although the ledger has them (e.g. whole_body/seed0, expert)")  # fmt: skip
+    p.add_argument("--only", nargs="+", default=None, metavar="CELL",
+                   help="run only these cells of the matrix (e.g. expert do-nothing: the reference rows need "
+                        "no demonstrations and no budget)")  # fmt: skip
     p.add_argument(
         "--commit-records",
         action="store_true",
@@ -321,13 +324,14 @@ def build_record(
     evaluations = {e["scenario"]: {"episodes": e["episodes"], "score_mean": e["score_mean"], "minutes": e["minutes"]}
                    for e in result["evals"]}  # fmt: skip
     demo_fields = ("task", "count", "seeds", "trajectory_sha256", "images_sha256")
+    demonstrations = {k: demos.get(k) for k in demo_fields} if spec.seed is not None else None  # refs: none
     return {
         "schema": ledger.SCHEMA, "cell": spec.name, "variant": spec.variant, "seed": spec.seed, "protocol": proto,
         "training": training,
         "machine": ledger.machine(threads=result.get("threads", 0), feature_precision=PINNED_PRECISION,
                                   eval_precision=spec.eval_precision),
         "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
-        "demonstrations": {k: demos.get(k) for k in demo_fields}, "evaluations": evaluations, "date": ledger.now(),
+        "demonstrations": demonstrations, "evaluations": evaluations, "date": ledger.now(),
     }  # fmt: skip
 
 
@@ -348,13 +352,17 @@ def main(argv: list[str] | None = None) -> int:
     data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
     cells = plan(args, sim_task, data)
     known = {c.name for c in cells}
-    if unknown := sorted(set(args.rerun) - known):
-        raise ConfigError(f"--rerun {unknown}: no such cell in this matrix; its cells: {sorted(known)}")
+    for flag, names in (("--rerun", args.rerun), ("--only", args.only or [])):
+        if unknown := sorted(set(names) - known):
+            raise ConfigError(f"{flag} {unknown}: no such cell in this matrix; its cells: {sorted(known)}")
+    if args.only:
+        cells = [c for c in cells if c.name in args.only]
     book = Ledger(root=ledger_dir(args))
     proto = protocol(args, sim_task)
     if args.pilot:  # before the budget exists: the pilot's record names its own steps
         return pilot(args, sim_task, data, book)
-    book.check_protocol(proto)
+    if said := book.check_protocol(proto):
+        print(said)
     todo = []
     for c in cells:
         have = None if c.name in args.rerun else book.finished(c.name)
@@ -365,14 +373,16 @@ def main(argv: list[str] | None = None) -> int:
     if not todo:
         print(f"all {len(cells)} cells are in the ledger {book.root}; next: panoptes report --ledger {book.root}")
         return 0
-    stopped = collect_if_missing(args, sim_task, data)
-    if stopped is not None:
-        return stopped
-    demos = dataset_identity(data)
-    print(f"demonstrations: {demos['count']} {demos['task']} episodes, trajectories {demos['trajectory_sha256'][:12]}, "
-          f"images {demos['images_sha256'][:12]}")  # fmt: skip
+    demos: dict[str, Any] = {}
+    if any(c.seed is not None for c in todo):  # the reference rows need no demonstrations
+        stopped = collect_if_missing(args, sim_task, data)
+        if stopped is not None:
+            return stopped
+        demos = dataset_identity(data)
+        print(f"demonstrations: {demos['count']} {demos['task']} episodes, trajectories "
+              f"{demos['trajectory_sha256'][:12]}, images {demos['images_sha256'][:12]}")  # fmt: skip
     for r in book.records():
-        if r["demonstrations"].get("trajectory_sha256") not in (None, demos["trajectory_sha256"]):
+        if demos and (r["demonstrations"] or {}).get("trajectory_sha256") not in (None, demos["trajectory_sha256"]):
             print(f"warning: cell {r['cell']} of the ledger was trained on demonstrations with another trajectory hash "
                   f"({r['demonstrations']['trajectory_sha256'][:12]}); the report shows each cell's", file=sys.stderr)  # fmt: skip
     engine = make_engine(args.engine, address=args.address, parallel=args.parallel, cpus=args.cell_cpus,

@@ -39,6 +39,7 @@ PROTOCOL = "protocol.json"  # not a key: the ledger's protocol file
 REQUIRED = ("schema", "cell", "variant", "seed", "protocol", "training", "machine", "git", "command",
             "demonstrations", "evaluations", "date")  # fmt: skip
 REQUIRED_MACHINE = ("cpu", "amx_bf16", "cores", "threads", "feature_precision", "eval_precision", "torch")
+TRAINING_KEYS = ("compute_rule", "profile", "overrides")  # bind once a trained cell is recorded
 REQUIRED_TRAINING = ("steps", "minutes", "checkpoint_sha256", "held_out_action_error")
 
 
@@ -66,20 +67,29 @@ class Ledger:
         p = self.root / PROTOCOL
         return _read_json(p) if p.exists() else None
 
-    def check_protocol(self, protocol: dict[str, Any]) -> None:
-        """Adopt ``protocol`` for an empty ledger; refuse a different one, naming the settings that differ."""
+    def check_protocol(self, protocol: dict[str, Any]) -> str | None:
+        """Adopt ``protocol`` for an empty ledger; refuse a different one, naming the settings that differ.
+
+        The training settings (``TRAINING_KEYS``: the budget rule, the profile, the extra overrides)
+        bind only once a trained cell is recorded: the reference rows train nothing, so they may be
+        recorded before the budget pilot has chosen the budget. -> a line saying what was updated."""
         have = self.protocol()
         if have is None:
             self.root.mkdir(parents=True, exist_ok=True)
             _write_json(self.root / PROTOCOL, protocol)
-            return
+            return None
         differ = {k for k in set(have) | set(protocol) if have.get(k) != protocol.get(k)}
+        trained = any(r["seed"] is not None for r in self.records())
+        if differ and not trained and differ <= set(TRAINING_KEYS):
+            _write_json(self.root / PROTOCOL, protocol)
+            return f"{self.root / PROTOCOL}: no trained cell yet, so the training settings are now the run's ({', '.join(sorted(differ))})"
         if differ:
             shown = "; ".join(f"{k}: ledger {have.get(k)!r}, now {protocol.get(k)!r}" for k in sorted(differ))
             raise LedgerError(
                 f"{self.root / PROTOCOL}: this matrix was started under another protocol ({shown}); "
                 "run with the ledger's settings, or give a new ledger folder with --ledger"
             )
+        return None
 
     def records(self) -> list[dict[str, Any]]:
         """Every record, checked; a broken one is refused by name."""
@@ -243,14 +253,14 @@ def provenance_table(records: list[dict[str, Any]]) -> str:
     lines = ["| cell | date | CPU | AMX | threads | features / eval | torch | commit | steps | minutes | "
              "held-out error (rad) | demonstrations |", "|---|" + "---|" * 11]  # fmt: skip
     for r in sorted(records, key=lambda r: (r["seed"] is not None, r["variant"], r["seed"] or 0)):
-        m, t, d = r["machine"], r["training"] or {}, r["demonstrations"]
+        m, t, d = r["machine"], r["training"] or {}, r["demonstrations"] or {}
         err, minutes = t.get("held_out_action_error"), t.get("minutes")
         lines.append(
             f"| {r['cell']} | {r['date'][:10]} | {m['cpu']} | {'yes' if m['amx_bf16'] else 'no'} | {m['threads']} | "
             f"{m['feature_precision']} / {m['eval_precision']} | {m['torch']} | {r['git']['commit'][:8]}"
             f"{' (dirty)' if r['git'].get('dirty') else ''} | {t.get('steps', '–')} | "
             f"{'–' if minutes is None else f'{minutes:.1f}'} | {'–' if err is None else f'{err:.4f}'} | "
-            f"{d.get('count')} × {d.get('task')}, {str(d.get('trajectory_sha256'))[:12]} |"
+            + (f"{d.get('count')} × {d.get('task')}, {str(d.get('trajectory_sha256'))[:12]} |" if d else "– |")
         )
     return "\n".join(lines)
 
