@@ -110,6 +110,16 @@ def predict_chunk(policy: ChunkPolicy, obs: RuntimeObservation) -> np.ndarray:
     return out[0]
 
 
+def limit_target(
+    target: np.ndarray, last: np.ndarray, joint_limits: np.ndarray, max_velocity: float, dt: float
+) -> tuple[np.ndarray, bool]:
+    """One control tick's target as it may be sent: at most ``max_velocity * dt`` from the last target
+    sent, then inside the joint limits (J, 2). -> (the target, whether the speed limit clipped it)."""
+    step = max_velocity * dt
+    clipped = np.clip(target, last - step, last + step)
+    return np.clip(clipped, joint_limits[:, 0], joint_limits[:, 1]), not np.allclose(clipped, target)
+
+
 @dataclass
 class _Chunk:
     start: float  # time of the observation it was predicted from: action i is due at start + i / action_hz
@@ -276,11 +286,9 @@ class ChunkRunner:
         return chunk.actions[i] * (1 - frac) + chunk.actions[j] * frac
 
     def _limit(self, target: np.ndarray, last: np.ndarray, dt: float) -> np.ndarray:
-        step = self.config.max_velocity * dt
-        clipped = np.clip(target, last - step, last + step)
-        if not np.allclose(clipped, target):
-            self.stats.velocity_limited += 1
-        return np.clip(clipped, self.limits[:, 0], self.limits[:, 1])
+        limited, slowed = limit_target(target, last, self.limits, self.config.max_velocity, dt)
+        self.stats.velocity_limited += slowed
+        return limited
 
     def _emergency_stop(self) -> None:
         self.stats.estopped = True

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,6 +89,42 @@ class ActionNoise:
         return self.value
 
 
+class ExpertEpisode:
+    """The scripted expert in control of ``env``, one control tick at a time, from the state
+    ``env.reset(seed)`` left: each ``tick`` asks the expert for its target, commands it (plus the DART
+    perturbation, if any) and steps one control period. ``over`` once the expert's script has ended
+    or the episode's time is up. ``run_expert_episode`` is this loop; the Gymnasium environment runs it
+    one observation period at a time."""
+
+    def __init__(self, env: SimRobot, seed: int, action_noise: float = 0.0, noise_tau_s: float = 0.4) -> None:
+        self.env = env
+        self.limits = env.robot.joint_limits
+        self.noise = ActionNoise(env.robot.n_joints, action_noise, noise_tau_s, 1.0 / env.config.control_hz,
+                                 np.random.default_rng([seed, 104729]))  # fmt: skip
+        self.expert = make_expert(env.task, np.random.default_rng(seed + 7919))
+        self.expert.reset(env.model, env.data, env.read_joints().position)
+        self.per_obs = round(env.config.control_hz / env.config.obs_hz)
+        self.n_ticks = int(round(env.task.episode_seconds * env.config.control_hz))
+        self.ticks = 0
+
+    @property
+    def over(self) -> bool:
+        return self.expert.done or self.ticks >= self.n_ticks
+
+    def tick(self, observe: Callable[[np.ndarray], None] | None = None) -> None:
+        """One control tick. ``observe(action)`` is called at each observation tick, before the command,
+        with the expert's own target inside the joint limits (the recorded action)."""
+        threads.govern()  # follow the other processes' load (cheap when not due)
+        env, limits = self.env, self.limits
+        target = self.expert.act(env.model, env.data)
+        if observe is not None and self.ticks % self.per_obs == 0:
+            observe(np.clip(target, limits[:, 0], limits[:, 1]))
+        executed = target + self.noise.step()
+        env.command_joints(np.clip(executed, limits[:, 0], limits[:, 1]))
+        env.step_control()
+        self.ticks += 1
+
+
 def run_expert_episode(
     env: SimRobot, seed: int, record=None, episode_id: str = "", action_noise: float = 0.0, noise_tau_s: float = 0.4
 ) -> tuple[float, int]:
@@ -95,36 +132,18 @@ def run_expert_episode(
     observation step is recorded. With ``action_noise`` the executed target is perturbed (DART) and
     the recorded action is still the expert's. Returns (score, number of recorded steps)."""
     env.reset(seed)
-    limits = env.robot.joint_limits
-    noise = ActionNoise(env.robot.n_joints, action_noise, noise_tau_s, 1.0 / env.config.control_hz,
-                        np.random.default_rng([seed, 104729]))  # fmt: skip
-    task = env.task
-    expert = make_expert(task, np.random.default_rng(seed + 7919))
-    expert.reset(env.model, env.data, env.read_joints().position)
-    per_obs = round(env.config.control_hz / env.config.obs_hz)
-    n_ticks = int(round(task.episode_seconds * env.config.control_hz))
+    episode = ExpertEpisode(env, seed, action_noise, noise_tau_s)
     index = 0
-    for tick in range(n_ticks):
-        threads.govern()  # follow the other processes' load (cheap when not due)
-        target = expert.act(env.model, env.data)
-        if record is not None and tick % per_obs == 0:
-            state = env.read_joints()
-            record(
-                StepRecord(
-                    episode_id=episode_id,
-                    index=index,
-                    timestamp=state.timestamp,
-                    frames=tuple(env.latest_frames()),
-                    joints=state.position,
-                    action=np.clip(target, limits[:, 0], limits[:, 1]),
-                )
-            )
-            index += 1
-        executed = target + noise.step()
-        env.command_joints(np.clip(executed, limits[:, 0], limits[:, 1]))
-        env.step_control()
-        if expert.done:
-            break
+
+    def observe(action: np.ndarray) -> None:
+        nonlocal index
+        state = env.read_joints()
+        record(StepRecord(episode_id=episode_id, index=index, timestamp=state.timestamp,
+                          frames=tuple(env.latest_frames()), joints=state.position, action=action))  # fmt: skip
+        index += 1
+
+    while not episode.over:
+        episode.tick(observe if record is not None else None)
     return env.score().score, index
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,11 +30,12 @@ from panoptes.runtime.observer import ObservationAssembler
 from panoptes.runtime.runner import ChunkPolicy, ChunkRunner, HoldPolicy, RunnerConfig
 from panoptes.signals import Interrupted
 from panoptes.sim.env import SimConfig, SimRobot
-from panoptes.sim.scenarios import get_scenario
+from panoptes.sim.scenarios import Scenario, get_scenario
 
 EXPERT = "expert"
 DO_NOTHING = "do-nothing"
 SHEET_CAMERA = "top_down"
+COMPLETE = 1.0  # a policy's episode stops once the task's score reaches this
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -101,20 +103,17 @@ def resolve_policy(
 
 def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     from panoptes.sim.backend import default_gl
-    from panoptes.sim.tasks import get_task
 
     default_gl()  # before the policy's kinematics import mujoco
     threads.configure(why="evaluation")  # the free cores, unless chosen already
 
     scenario = get_scenario(cfg.scenario)
     policy, variant, blink, trained_for = resolve_policy(spec, cfg)
-    task = get_task(cfg.task, **{**scenario.task_overrides, **cfg.task_overrides})
     robot = trained_for or get_robot(cfg.robot)
     if policy == DO_NOTHING:
         policy = HoldPolicy(camera_names=[robot.cameras[0].name])  # RoboPanoptes: head_tip
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
-    sim_config = SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance)
-    env = SimRobot(task, sim_config, robot)
+    env = scenario_robot(cfg.task, scenario, robot, cameras, cfg.width, cfg.height, cfg.task_overrides)
     out = result_dir(cfg, variant)
     out.mkdir(parents=True, exist_ok=True)
     episodes = []
@@ -165,6 +164,36 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     return result
 
 
+def scenario_robot(
+    task: str,
+    scenario: Scenario,
+    robot: RobotDescription,
+    cameras: Sequence[str],
+    width: int,
+    height: int,
+    task_overrides: dict[str, Any] | None = None,
+) -> SimRobot:
+    """The simulated robot an evaluation runs ``task`` in under ``scenario``: its task changes (with
+    ``task_overrides`` on top) and robot appearance, rendering ``cameras`` at ``width`` x ``height``."""
+    from panoptes.sim.tasks import get_task
+
+    built = get_task(task, **{**scenario.task_overrides, **(task_overrides or {})})
+    config = SimConfig(width=width, height=height, cameras=tuple(cameras), appearance=scenario.appearance)
+    return SimRobot(built, config, robot)
+
+
+def episode_observer(
+    env: SimRobot, seed: int, scenario: Scenario, cameras: Sequence[str], T_o: int, blink: str, max_frame_age_s: float
+) -> tuple[FaultyFrameSource, ObservationAssembler]:
+    """What a policy sees in the episode of ``seed``: the scenario's camera faults for that seed around
+    the simulated cameras, assembled at the observation rate. Call it after ``env.reset(seed)``."""
+    frames = FaultyFrameSource(env, scenario.faults_for(seed))
+    assembler = ObservationAssembler(
+        frames, env, cameras, T_o, env.clock, blink_mode=blink, max_frame_age_s=max_frame_age_s
+    )
+    return frames, assembler
+
+
 def print_progress(k: int, n: int, ep: EpisodeResult, done: list[EpisodeResult], what: str) -> None:
     running = float(np.mean([e.score for e in done]))
     video = f", video {ep.video_s:.1f} s" if ep.video else ""
@@ -198,10 +227,8 @@ def _policy_episode(
 ) -> EpisodeResult:
     env.reset(seed)
     video = _open_video(env, video_target)
-    frames = FaultyFrameSource(env, scenario.faults_for(seed))
-    assembler = ObservationAssembler(
-        frames, env, policy.camera_names, policy.T_o, env.clock, blink_mode=blink, max_frame_age_s=cfg.max_frame_age_s
-    )
+    frames, assembler = episode_observer(env, seed, scenario, policy.camera_names, policy.T_o, blink,
+                                         cfg.max_frame_age_s)  # fmt: skip
     runner = ChunkRunner(
         policy, assembler, env, env.clock, env.robot.joint_limits,
         RunnerConfig(control_hz=env.config.control_hz, action_hz=env.config.obs_hz, T_a=cfg.T_a,
@@ -217,7 +244,7 @@ def _policy_episode(
         running = env.score().score
         if video is not None and assembler.history:
             video.observe(assembler.history[-1], policy.camera_names, running)
-        return running >= 1.0
+        return running >= COMPLETE
 
     start = time.perf_counter()
     try:
