@@ -110,6 +110,13 @@ def predict_chunk(policy: ChunkPolicy, obs: RuntimeObservation) -> np.ndarray:
     return out[0]
 
 
+def chunk_due(t: float, start: float | None, T_a: int, dt_a: float) -> bool:
+    """Whether a synchronous runner asks for the next chunk at the control tick due at ``t``: there is
+    none yet (``start`` None), or the current one, predicted from the observation sampled at ``start``
+    (the clock's reading), has had its ``T_a`` actions' time."""
+    return start is None or t >= start + T_a * dt_a - 1e-9
+
+
 def limit_target(
     target: np.ndarray, last: np.ndarray, joint_limits: np.ndarray, max_velocity: float, dt: float
 ) -> tuple[np.ndarray, bool]:
@@ -206,7 +213,7 @@ class ChunkRunner:
     def _next_chunk(self, chunk: _Chunk | None, t: float, dt_a: float) -> _Chunk:
         ends = None if chunk is None else chunk.start + self.T_a * dt_a
         if not self.config.asynchronous:
-            if chunk is None or t >= ends - 1e-9:
+            if chunk_due(t, None if chunk is None else chunk.start, self.T_a, dt_a):
                 chunk = self._infer_now()
             return chunk
         # Asynchronous: take a finished chunk; ask for the next one early enough to arrive in time.
