@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 import panoptes.gym
 from panoptes.errors import UserError
-from panoptes.gym import ScriptedExpert
+from panoptes.gym import ExpertAgent
 from panoptes.gym.spaces import AGENT_POS, CAMERA_POSE, CAMERA_VALID, PIXELS
 from panoptes.keys import IMAGES, JOINTS
 from panoptes.sim.evaluate import EvalConfig, evaluate
@@ -114,7 +114,7 @@ def test_a_policy_sees_and_scores_in_the_env_what_sim_eval_gives_it(tmp_path):
 
 def expert_scores_through_env(env_id: str, seeds, **options) -> list[float]:
     env = gym.make(env_id, **SMALL, **options)
-    expert = ScriptedExpert(env)
+    expert = ExpertAgent(env)
     scores = []
     try:
         for seed in seeds:

@@ -13,7 +13,7 @@ is made. See docs/gym.md.
 
 from __future__ import annotations
 
-from panoptes.gym.expert import ScriptedExpert
+from panoptes.gym.expert import ExpertAgent
 
 # environment id -> the task it runs (panoptes.sim.tasks)
 ENVIRONMENTS = {
@@ -24,7 +24,7 @@ ENVIRONMENTS = {
 }
 ENTRY_POINT = "panoptes.gym.env:PanoptesEnv"
 
-__all__ = ["ENVIRONMENTS", "ScriptedExpert", "register_environments"]
+__all__ = ["ENVIRONMENTS", "ExpertAgent", "register_environments"]
 
 
 def _gymnasium():

@@ -23,6 +23,7 @@ from panoptes.errors import ConfigError
 from panoptes.gym.config import GymConfig
 from panoptes.gym.spaces import AGENT_POS, CAMERA_POSE, CAMERA_VALID, PIXELS, action_space, observation_space
 from panoptes.runtime.runner import RunnerConfig, chunk_due, limit_target
+from panoptes.sim.evaluate import COMPLETE, episode_observer, scenario_robot
 
 FIRST_UNSEEDED = 100_000  # seeds drawn for reset() start here, apart from collection's small seeds
 
@@ -37,7 +38,6 @@ class PanoptesEnv(gymnasium.Env):
         from panoptes.robot.kinematics import CameraKinematics
         from panoptes.robot.registry import get_robot
         from panoptes.sim.backend import default_gl
-        from panoptes.sim.evaluate import scenario_robot
         from panoptes.sim.scenarios import get_scenario
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -78,8 +78,6 @@ class PanoptesEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """``seed`` is sim eval's episode seed (its ``--seed``); without one, the next seed is drawn from
         the environment's generator (seeded by the last ``seed`` given, at random before any)."""
-        from panoptes.sim.evaluate import episode_observer
-
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
             raise ConfigError(f"seed must be a whole number >= 0, got {seed!r}")
         if options:
@@ -103,11 +101,9 @@ class PanoptesEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        """Hold ``action`` (J joint targets, model radians) for one observation period."""
+        """``action`` (J joint targets, model radians) as the target of one observation period's ticks."""
         self._check_running()
         action = self._checked(action)
-        from panoptes.sim.evaluate import COMPLETE
-
         cfg = self.runner_config
         dt, dt_a = 1.0 / cfg.control_hz, 1.0 / cfg.action_hz
         # The runner's schedule for chunks of one action: the new action replaces the one executing at
@@ -137,10 +133,8 @@ class PanoptesEnv(gymnasium.Env):
     def expert_step(self, episode) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         """One observation period with the task's scripted expert in control instead of an action:
         ``episode`` (``panoptes.sim.collect.ExpertEpisode`` on ``self.sim``, made after ``reset``)
-        commands every control tick, as sim eval's expert row does. ``panoptes.gym.ScriptedExpert``
+        commands every control tick, as sim eval's expert row does. ``panoptes.gym.ExpertAgent``
         wraps this."""
-        from panoptes.sim.evaluate import COMPLETE
-
         self._check_running()
         terminated = truncated = False
         for _ in range(self.per_obs):

@@ -34,7 +34,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("viz",),
     ("training",),
     ("sim",),
-    ("interop", "report", "bench", "stages", "matrix", "ablations", "demo", "cli"),
+    ("interop", "report", "bench", "gym", "stages", "matrix", "ablations", "demo", "cli"),
 )
 
 
