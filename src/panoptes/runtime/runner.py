@@ -110,6 +110,23 @@ def predict_chunk(policy: ChunkPolicy, obs: RuntimeObservation) -> np.ndarray:
     return out[0]
 
 
+def chunk_due(t: float, start: float | None, T_a: int, dt_a: float) -> bool:
+    """Whether a synchronous runner asks for the next chunk at the control tick due at ``t``: there is
+    none yet (``start`` None), or the current one, predicted from the observation sampled at ``start``
+    (the clock's reading), has had its ``T_a`` actions' time."""
+    return start is None or t >= start + T_a * dt_a - 1e-9
+
+
+def limit_target(
+    target: np.ndarray, last: np.ndarray, joint_limits: np.ndarray, max_velocity: float, dt: float
+) -> tuple[np.ndarray, bool]:
+    """One control tick's target as it may be sent: at most ``max_velocity * dt`` from the last target
+    sent, then inside the joint limits (J, 2). -> (the target, whether the speed limit clipped it)."""
+    step = max_velocity * dt
+    clipped = np.clip(target, last - step, last + step)
+    return np.clip(clipped, joint_limits[:, 0], joint_limits[:, 1]), not np.allclose(clipped, target)
+
+
 @dataclass
 class _Chunk:
     start: float  # time of the observation it was predicted from: action i is due at start + i / action_hz
@@ -196,7 +213,7 @@ class ChunkRunner:
     def _next_chunk(self, chunk: _Chunk | None, t: float, dt_a: float) -> _Chunk:
         ends = None if chunk is None else chunk.start + self.T_a * dt_a
         if not self.config.asynchronous:
-            if chunk is None or t >= ends - 1e-9:
+            if chunk_due(t, None if chunk is None else chunk.start, self.T_a, dt_a):
                 chunk = self._infer_now()
             return chunk
         # Asynchronous: take a finished chunk; ask for the next one early enough to arrive in time.
@@ -276,11 +293,9 @@ class ChunkRunner:
         return chunk.actions[i] * (1 - frac) + chunk.actions[j] * frac
 
     def _limit(self, target: np.ndarray, last: np.ndarray, dt: float) -> np.ndarray:
-        step = self.config.max_velocity * dt
-        clipped = np.clip(target, last - step, last + step)
-        if not np.allclose(clipped, target):
-            self.stats.velocity_limited += 1
-        return np.clip(clipped, self.limits[:, 0], self.limits[:, 1])
+        limited, slowed = limit_target(target, last, self.limits, self.config.max_velocity, dt)
+        self.stats.velocity_limited += slowed
+        return limited
 
     def _emergency_stop(self) -> None:
         self.stats.estopped = True
