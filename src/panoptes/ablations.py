@@ -19,7 +19,7 @@ The protocol (the defaults; ``docs/ablations.md`` says why):
 
 Training runs go to the MLflow experiment ``panoptes-ablations-<task>``, evaluations to
 ``panoptes-eval`` (tagged with variant and seed), where ``panoptes report`` turns them into the table
-with bootstrap intervals and paired differences. One MLflow store for every cell: ``--mlflow-uri``
+with 95 % intervals and paired differences. One MLflow store for every cell: ``--mlflow-uri``
 (a sqlite file here, a tracking server's ``http://`` URI on a cluster).
 
 Run again, it continues: finished cells and evaluations are found on disk and skipped, a half-trained
