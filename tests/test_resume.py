@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,110 @@ def test_an_exception_marks_the_mlflow_run_failed_at_once(tmp_path, dataset):
         json.loads((run_dir / "run.json").read_text())["mlflow_run_id"]
     )
     assert run.info.status == "FAILED" and run.data.tags["panoptes.stop_reason"] == "RuntimeError: boom at step 2"
+
+
+# A training that stops at PAUSE_AT and waits for the file GO: a run that is still being trained.
+PAUSED = textwrap.dedent(
+    """
+    import os, sys, time
+    from pathlib import Path
+    import torch
+    torch.set_num_threads(1)
+    from lightning.pytorch.callbacks import Callback
+    from panoptes.cli.main import run_guarded
+    from panoptes.config import load_experiment
+    from panoptes.training.fit import train
+
+    class Pause(Callback):
+        def on_train_batch_end(self, trainer, *a):
+            if trainer.global_step == int(os.environ["PAUSE_AT"]):
+                Path(os.environ["PAUSED"]).write_text(str(os.getpid()))
+                deadline = time.monotonic() + 200
+                while not Path(os.environ["GO"]).exists() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+
+    resume = os.environ.get("RESUME") or None
+    cfg = load_experiment(Path(resume) / "config.yaml" if resume else sys.argv[1], sys.argv[2:])
+    sys.exit(run_guarded(lambda: train(cfg, callbacks=[Pause()], resume=resume) and 0))
+    """
+)
+
+
+def start_paused(tmp_path, args, pause_at, resume=None):
+    script = tmp_path / "paused_script.py"
+    script.write_text(PAUSED)
+    for f in ("paused", "go"):
+        (tmp_path / f).unlink(missing_ok=True)
+    env = {**os.environ, "PAUSE_AT": str(pause_at), "PAUSED": str(tmp_path / "paused"), "GO": str(tmp_path / "go"),
+           "RESUME": str(resume or "")}  # fmt: skip
+    proc = subprocess.Popen([sys.executable, str(script), str(EXPERIMENTS / "sweep" / "whole_body.yaml"), *args],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 240
+    while not (tmp_path / "paused").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-3000:]
+        time.sleep(0.05)
+    return proc
+
+
+def go_and_finish(tmp_path, proc):
+    (tmp_path / "go").write_text("")
+    _, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr[-3000:]
+
+
+def test_a_run_is_trained_by_one_process_at_a_time(tmp_path, dataset, capsys):
+    """`--resume RUN` while the run still trains, and a second `--resume RUN` while a first one
+    trains, are refused naming the other pid, before MLflow is touched; no step is logged twice."""
+    from mlflow.tracking import MlflowClient
+
+    from panoptes.cli.main import main
+
+    args = overrides(tmp_path, dataset)
+    original = start_paused(tmp_path, args, pause_at=4)
+    (run_dir,) = (tmp_path / "runs" / "whole_body").iterdir()
+    record = json.loads((run_dir / "run.json").read_text())
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    logged = len(client.get_metric_history(record["mlflow_run_id"], "train/loss_step"))
+
+    assert main(["train", "--resume", str(run_dir), *args]) == 2
+    err = capsys.readouterr().err
+    assert f"{run_dir} is being trained by another process (pid {original.pid})" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 3
+    run = client.get_run(record["mlflow_run_id"])  # untouched: not reopened, not swept as stale
+    assert run.info.status == "RUNNING"
+    assert len(client.get_metric_history(record["mlflow_run_id"], "train/loss_step")) == logged
+    go_and_finish(tmp_path, original)
+
+    # Two resumes at once (a longer run): the second is refused with the first one's pid.
+    more = [*args, "train.max_steps=12"]
+    first = start_paused(tmp_path, more, pause_at=10, resume=run_dir)
+    assert main(["train", "--resume", str(run_dir), *more]) == 2
+    assert f"(pid {first.pid})" in capsys.readouterr().err
+    go_and_finish(tmp_path, first)
+    assert json.loads((run_dir / "summary.json").read_text())["steps"] == 12
+    steps = [m.step for m in client.get_metric_history(record["mlflow_run_id"], "train/loss_step")]
+    assert len(steps) == len(set(steps)) and max(steps) >= 10, steps  # every step logged once
+    assert len(client.search_runs([run.info.experiment_id])) == 1
+
+
+def test_resume_with_a_changed_experiment_file_is_refused_naming_the_keys(tmp_path, dataset, capsys):
+    from panoptes.cli.main import main
+    from panoptes.training.fit import train
+
+    args = overrides(tmp_path, dataset, "train.max_steps=2")
+    done = train(load_experiment(EXPERIMENTS / "sweep" / "whole_body.yaml", args))
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(f"inherit: {EXPERIMENTS / 'sweep' / 'whole_body.yaml'}\nname: whole_body\noptim: {{lr: 0.5}}\n")
+    before = (done.run_dir / "config.yaml").read_text()
+
+    assert main(["train", "--resume", str(done.run_dir), "--experiment", str(changed), *args]) == 2
+    err = capsys.readouterr().err
+    assert f"{changed} differs from the run's own {done.run_dir / 'config.yaml'} in 1 key(s)" in err, err
+    assert f"optim.lr: 0.0003 in the run, 0.5 in {changed}" in err and "key=value" in err
+    assert (done.run_dir / "config.yaml").read_text() == before  # nothing was trained or rewritten
+    assert main(["train", "--resume", str(done.run_dir), "--profile", str(EXPERIMENTS / "cpu.yaml")]) == 2
+    assert "a resumed run keeps its own settings" in capsys.readouterr().err
+    # The same file and overrides the run was started with resolve to its settings: accepted.
+    same = ["train", "--resume", str(done.run_dir), "--experiment", str(EXPERIMENTS / "sweep" / "whole_body.yaml")]
+    assert main([*same, *overrides(tmp_path, dataset, "train.max_steps=3")]) == 0
+    assert json.loads((done.run_dir / "summary.json").read_text())["steps"] == 3

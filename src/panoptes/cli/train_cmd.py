@@ -17,8 +17,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--resume",
         default=None,
         metavar="RUN_DIR|last",
-        help="continue a stopped run from its newest checkpoint, in the same folder and MLflow run; "
-        "'last': the newest run of --experiment",
+        help="continue a stopped run from its newest checkpoint, in the same folder and MLflow run, with "
+        "the settings it was started with (its config.yaml) and key=value overrides on top; 'last': the "
+        "newest run of --experiment. An --experiment (and --profile) given beside it must resolve to the "
+        "run's settings: one that differs is refused, naming each key. A run being trained by another "
+        "process is refused, naming its pid",
     )
     p.add_argument(
         "--profile",
@@ -44,22 +47,32 @@ def resolve_resume(args: argparse.Namespace):
 
     from panoptes.config import load_experiment
     from panoptes.errors import ConfigError
-    from panoptes.training.resume import check_run_dir, latest_run
+    from panoptes.training.resume import check_run_dir, check_same_settings, latest_run
 
     if args.resume is None:
         if args.experiment is None:
             raise ConfigError("panoptes train needs --experiment FILE (or --resume RUN_DIR to continue a run)")
         return load_experiment(args.experiment, args.overrides, profiles=args.profile), None
+    given = None
+    if args.experiment is not None:
+        given = load_experiment(args.experiment, args.overrides, profiles=args.profile)
+    elif args.profile:
+        raise ConfigError(
+            f"--profile {args.profile[0]} with --resume {args.resume}: a resumed run keeps its own settings; "
+            "give a change as key=value instead"
+        )
     if args.resume == "last":
-        if args.experiment is None:
+        if given is None:
             raise ConfigError("--resume last needs --experiment FILE: the newest run of which experiment?")
-        cfg = load_experiment(args.experiment, args.overrides, profiles=args.profile)
-        run_dir = latest_run(Path(cfg.output_dir) / cfg.name)
+        run_dir = latest_run(Path(given.output_dir) / given.name)
     else:
         run_dir = Path(args.resume)
     run_dir = check_run_dir(run_dir)
     # the run's own resolved config; overrides given now (a longer train.max_steps, say) apply on top
-    return load_experiment(run_dir / "config.yaml", args.overrides), run_dir
+    cfg = load_experiment(run_dir / "config.yaml", args.overrides)
+    if given is not None:
+        check_same_settings(run_dir, cfg, given, args.experiment)
+    return cfg, run_dir
 
 
 def run_train(args: argparse.Namespace) -> int:

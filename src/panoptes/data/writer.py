@@ -19,7 +19,6 @@ out of the manifest, and its id is never reused.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import os
@@ -35,7 +34,7 @@ import numpy as np
 
 from panoptes import signals
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
-from panoptes.errors import BusyError, DataError, MissingFileError
+from panoptes.errors import DataError, MissingFileError
 from panoptes.keys import (
     ACTION,
     CAM_TIMESTAMP,
@@ -48,6 +47,7 @@ from panoptes.keys import (
     Sidecar,
     StepMeta,
 )
+from panoptes.locks import FolderLock
 from panoptes.robot.description import RobotDescription
 
 MANIFEST = "manifest.json"
@@ -245,7 +245,11 @@ class ShardWriter:
             "task": task,
             "val_every": val_every,
         }
-        self._lock = FolderLock.acquire(self.root)  # before touching anything in the folder
+        self._lock = FolderLock.acquire(  # before touching anything in the folder
+            self.root,
+            busy="{root} is being written by another process ({holder}); two writers into one folder lose episodes",
+            hint="wait for it to finish (or stop it), or write to another folder",
+        )
         weakref.finalize(self, self._lock.release)
         for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode, not of a live writer
             if not _written_by_live_process(stale):
@@ -346,56 +350,6 @@ class ShardWriter:
 
     def _write_manifest(self) -> None:
         atomic_write_text(self.root / MANIFEST, json.dumps(build_manifest(self.header, self.entries), indent=1))
-
-
-class FolderLock:
-    """An exclusive ``flock`` on the dataset folder itself (no file is added to it), shared by the
-    writers of one process; the kernel drops it when the process dies."""
-
-    _held: dict[Path, FolderLock] = {}
-
-    def __init__(self, path: Path, fd: int) -> None:
-        self.path, self.fd, self.users = path, fd, 0
-
-    @classmethod
-    def acquire(cls, root: Path) -> FolderLock:
-        key = root.resolve()
-        lock = cls._held.get(key)
-        if lock is None:
-            fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = lock_holder(os.fstat(fd).st_ino)
-                os.close(fd)
-                raise BusyError(
-                    f"{root} is being written by another process ({holder}); two writers into one folder lose episodes",
-                    hint="wait for it to finish (or stop it), or write to another folder",
-                ) from None
-            lock = cls._held[key] = cls(key, fd)
-        lock.users += 1
-        return lock
-
-    def release(self) -> None:
-        if self.users == 0:
-            return
-        self.users -= 1
-        if self.users == 0:
-            self._held.pop(self.path, None)
-            os.close(self.fd)  # closing the last descriptor releases the flock
-
-
-def lock_holder(inode: int) -> str:
-    """``pid N`` of the process holding a flock on ``inode``, from ``/proc/locks`` (Linux)."""
-    try:
-        lines = Path("/proc/locks").read_text().splitlines()
-    except OSError:
-        return "pid unknown"
-    for line in lines:
-        parts = line.split()
-        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5].rsplit(":", 1)[-1] == str(inode):
-            return f"pid {parts[4]}"
-    return "pid unknown"
 
 
 def _written_by_live_process(tmp: Path) -> bool:

@@ -13,6 +13,7 @@ rows: ``expert`` (the scripted expert with privileged state, the upper bound) an
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -21,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from panoptes import threads
+from panoptes import signals, threads
+from panoptes.data.writer import atomic_write_text
+from panoptes.locks import FolderLock
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
 from panoptes.runtime.faults import FaultyFrameSource
@@ -34,6 +37,7 @@ from panoptes.sim.scenarios import get_scenario
 EXPERT = "expert"
 DO_NOTHING = "do-nothing"
 SHEET_CAMERA = "top_down"
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,55 +118,127 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
         policy = HoldPolicy(camera_names=[robot.cameras[0].name])  # RoboPanoptes: head_tip
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
     sim_config = SimConfig(width=cfg.width, height=cfg.height, cameras=cameras, appearance=scenario.appearance)
-    env = SimRobot(task, sim_config, robot)
     out = result_dir(cfg, variant)
     out.mkdir(parents=True, exist_ok=True)
-    episodes = []
+    with lock_result_dir(out):  # before the ledger is read or MLflow is told anything
+        ledger = Ledger(out, spec, cfg)
+        episodes = ledger.read()
+        if episodes and cfg.progress:
+            print(f"[{cfg.task}/{cfg.scenario}/{variant}] {len(episodes)}/{cfg.episodes} rollouts already in "
+                  f"{ledger.path}: continuing at seed {cfg.seed + len(episodes)}", file=sys.stderr, flush=True)  # fmt: skip
+        env = SimRobot(task, sim_config, robot)
+        try:
+            _rollouts(env, policy, cfg, blink, scenario, out, episodes, ledger, f"{cfg.task}/{cfg.scenario}/{variant}")
+        finally:
+            env.close()
+        scores = np.array([e.score for e in episodes])
+        result = {
+            "task": cfg.task,
+            "scenario": cfg.scenario,
+            "variant": variant,
+            "policy": spec if isinstance(spec, str) else type(spec).__name__,
+            "blink_mode": blink,
+            "score_mean": float(scores.mean()),
+            "score_std": float(scores.std()),
+            "success_rate": float(np.mean([e.success for e in episodes])),
+            "episodes": [asdict(e) for e in episodes],
+            "config": asdict(cfg),
+        }
+        path = out / "result.json"
+        with signals.held():  # the result replaces the ledger in one step
+            atomic_write_text(path, json.dumps(result, indent=1))
+            ledger.path.unlink(missing_ok=True)
+        result["json"] = str(path)
+        if cfg.mlflow_uri:
+            log_to_mlflow(result, cfg.mlflow_uri, cfg.experiment, out)
+    return result
+
+
+def lock_result_dir(out: Path) -> FolderLock:
+    """One evaluation writes a result folder: a second would overwrite ``result.json`` and give MLflow
+    two runs for one cell."""
+    return FolderLock.acquire(
+        out,
+        busy="{root} is being written by another evaluation ({holder}); two into one folder keep only the "
+        "last result.json and log the cell to MLflow twice",
+        hint="wait for it to finish (or stop it), or give another --out",
+    )
+
+
+def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes: list, ledger, what: str) -> None:
+    """Run the rollouts ``episodes`` (those the ledger kept) does not hold yet, committing each to the
+    ledger as it finishes. A signal keeps the finished ones; the rollout it cut short leaves no file."""
     view = _top_down_view(env, cfg)
+    files: tuple[Path | None, Path | None] = (None, None)
     try:
-        for k in range(cfg.episodes):
+        for k in range(len(episodes), cfg.episodes):
             seed = cfg.seed + k
             sheet = out / f"episode{k:03d}_seed{seed}.png" if cfg.sheets else None
             video = out / f"episode{k:03d}_seed{seed}.mp4" if cfg.videos else None
+            files = (sheet, video)
             if policy == EXPERT:
                 ep = _expert_episode(env, seed, cfg, sheet, (video, view))
             else:
                 ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet, (video, view))
-            episodes.append(ep)
+            with signals.held():  # the rollout counts once its ledger entry is on disk
+                episodes.append(ep)
+                ledger.write(episodes)
+                files = (None, None)
             if cfg.progress:
-                print_progress(k, cfg.episodes, ep, episodes, f"{cfg.task}/{cfg.scenario}/{variant}")
+                print_progress(k, cfg.episodes, ep, episodes, what)
     except Interrupted as e:  # keep the finished rollouts, and say how to run the rest
+        for f in files:  # the rollout in progress: its video (closed on the way out) and sheet
+            if f is not None:
+                f.unlink(missing_ok=True)
         if episodes:
-            partial = out / "partial.json"
-            partial.write_text(
-                json.dumps({"episodes": [asdict(ep) for ep in episodes], "config": asdict(cfg)}, indent=1)
-            )
-            e.kept.append(f"{len(episodes)} finished rollout(s) in {partial}")
-        e.resume = f"the same command with --seed {cfg.seed + len(episodes)} --episodes {cfg.episodes - len(episodes)}"
+            e.kept.append(f"{len(episodes)} finished rollout(s) in {ledger.path}")
+        e.resume = f"the same command: it keeps those and runs the other {cfg.episodes - len(episodes)}"
         raise
     finally:
         if view is not None:
             view.close()
-        env.close()
-    scores = np.array([e.score for e in episodes])
-    result = {
-        "task": cfg.task,
-        "scenario": cfg.scenario,
-        "variant": variant,
-        "policy": spec if isinstance(spec, str) else type(spec).__name__,
-        "blink_mode": blink,
-        "score_mean": float(scores.mean()),
-        "score_std": float(scores.std()),
-        "success_rate": float(np.mean([e.success for e in episodes])),
-        "episodes": [asdict(e) for e in episodes],
-        "config": asdict(cfg),
-    }
-    path = out / "result.json"
-    path.write_text(json.dumps(result, indent=1))
-    result["json"] = str(path)
-    if cfg.mlflow_uri:
-        log_to_mlflow(result, cfg.mlflow_uri, cfg.experiment, out)
-    return result
+
+
+class Ledger:
+    """``partial.json``: the finished rollouts of an evaluation not yet complete, rewritten atomically
+    after each one. An evaluation with the same policy and the same settings (``EvalConfig``; for a
+    checkpoint file also its size and time) continues from it; ``result.json`` replaces it at the end.
+    A ledger of other settings is left out, and replaced by this evaluation's own."""
+
+    def __init__(self, out: Path, spec, cfg: EvalConfig) -> None:
+        self.path = out / "partial.json"
+        self.cfg = cfg
+        self.key = {"policy": _policy_identity(spec), "config": json.loads(json.dumps(asdict(cfg)))}
+
+    def read(self) -> list[EpisodeResult]:
+        if self.key["policy"] is None:  # a policy object: nothing says it is the same one
+            return []
+        try:
+            data = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return []
+        except (OSError, json.JSONDecodeError) as e:
+            log.warning("%s is unreadable (%s): running every rollout again", self.path, e)
+            return []
+        if {k: data.get(k) for k in self.key} != self.key:
+            log.warning("%s holds rollouts of other settings or another policy: running every rollout again, "
+                        "and replacing it", self.path)  # fmt: skip
+            return []
+        return [EpisodeResult(**ep) for ep in data["episodes"]][: self.cfg.episodes]
+
+    def write(self, episodes: list[EpisodeResult]) -> None:
+        atomic_write_text(self.path, json.dumps({**self.key, "episodes": [asdict(e) for e in episodes]}, indent=1))
+
+
+def _policy_identity(spec) -> dict[str, Any] | None:
+    """What makes a second evaluation's policy the same: a reference row's name, a checkpoint's path,
+    size and modification time; None for a policy object."""
+    if not isinstance(spec, str):
+        return None
+    if spec in (EXPERT, DO_NOTHING):
+        return {"name": spec}
+    st = Path(spec).stat()
+    return {"checkpoint": str(Path(spec).resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
 def print_progress(k: int, n: int, ep: EpisodeResult, done: list[EpisodeResult], what: str) -> None:

@@ -14,6 +14,7 @@ import yaml
 
 from panoptes import threads
 from panoptes.config import ExperimentConfig
+from panoptes.locks import FolderLock
 from panoptes.robot.registry import get_robot
 
 
@@ -129,6 +130,54 @@ def train(
     """Train ``cfg``; ``resume`` (a run folder) continues that run from its newest checkpoint, into the
     same folder and MLflow run (see ``training/resume.py``)."""
     import lightning.pytorch as pl
+
+    from panoptes.training import resume as resuming
+
+    threads.configure(why="training")  # the free cores, unless --threads / OMP_NUM_THREADS chose
+    pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
+    robot = get_robot(cfg.robot)
+    lock, run_dir, owner = None, None, False
+    if resume:
+        resume = resuming.check_run_dir(Path(resume))
+        if launch_rank() == 0:  # before its checkpoint is chosen, its config rewritten or MLflow reopened
+            lock = lock_run_dir(resume)
+    try:
+        if resume:
+            os.environ[RUN_DIR_ENV] = str(resume.resolve())
+        resume_from = resuming.checkpoints(resume)[0] if resume else None
+        run_dir, owner = resolve_run_dir(cfg)
+        if owner and lock is None:
+            lock = lock_run_dir(run_dir)  # held for the whole fit: a --resume of this run meanwhile is refused
+        return _train(cfg, robot, run_dir, owner, resume_from, tags=tags, callbacks=callbacks)
+    finally:
+        if lock is not None:
+            lock.release()
+        if owner and os.environ.get(RUN_DIR_ENV) == str(run_dir.resolve()):
+            del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
+
+
+def lock_run_dir(run_dir: Path) -> FolderLock:
+    """One process trains a run folder: a second (``--resume`` while it runs, or two resumes at once)
+    would log every step twice into the same MLflow run and race on its checkpoints."""
+    return FolderLock.acquire(
+        run_dir,
+        busy="{root} is being trained by another process ({holder}); two trainings of one run log every step twice",
+        hint="wait for it to finish, or stop it (it saves a checkpoint and says how to continue), "
+        "or start a new run without --resume",
+    )
+
+
+def _train(
+    cfg: ExperimentConfig,
+    robot,
+    run_dir: Path,
+    owner: bool,
+    resume_from: Path | None,
+    *,
+    tags: dict[str, str] | None,
+    callbacks: list | None,
+) -> TrainResult:
+    import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 
     from panoptes import signals
@@ -140,13 +189,7 @@ def train(
     from panoptes.training.ema import PowerEMA
     from panoptes.training.system import PolicySystem
 
-    threads.configure(why="training")  # the free cores, unless --threads / OMP_NUM_THREADS chose
-    pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
-    robot = get_robot(cfg.robot)
-    resume_from = resuming.checkpoints(resuming.check_run_dir(Path(resume)))[0] if resume else None
-    if resume:
-        os.environ[RUN_DIR_ENV] = str(Path(resume).resolve())
-    run_dir, owner = resolve_run_dir(cfg)
+    resume = resume_from is not None
     if owner:
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
@@ -210,8 +253,6 @@ def train(
         raise
     finally:
         signals.clear()
-        if owner and os.environ.get(RUN_DIR_ENV) == str(run_dir.resolve()):
-            del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
     seconds = time.perf_counter() - t0
     checkpoint = Path(ckpt_cb.best_model_path or ckpt_cb.last_model_path or run_dir / "checkpoints" / "last.ckpt")
     if (

@@ -77,6 +77,26 @@ def check_run_dir(run_dir: Path) -> Path:
     return run_dir
 
 
+def check_same_settings(run_dir: Path, run_cfg, given_cfg, given: str | Path) -> None:
+    """A resumed run keeps the settings it was started with (``run_dir/config.yaml``, with the overrides
+    given now on top). An experiment file given beside ``--resume`` that would set something else is
+    refused with every key that differs, rather than silently ignored."""
+    from panoptes.training.fit import flatten
+
+    ours, theirs = flatten(run_cfg.to_dict()), flatten(given_cfg.to_dict())
+    differ = [k for k in sorted(ours.keys() | theirs.keys()) if ours.get(k) != theirs.get(k)]
+    if not differ:
+        return
+    shown = "; ".join(f"{k}: {ours.get(k)!r} in the run, {theirs.get(k)!r} in {given}" for k in differ[:4])
+    more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
+    raise ConfigError(
+        f"--resume {run_dir}: {given} differs from the run's own {Path(run_dir) / 'config.yaml'} in "
+        f"{len(differ)} key(s): {shown}{more}; a resumed run keeps its own settings",
+        hint="to change one for the rest of the run, give it as key=value after --resume "
+        "(e.g. train.max_steps=2000); to train with the file's settings, start a new run without --resume",
+    )
+
+
 class SafePointCheckpoint(Checkpoint):
     """Saves ``checkpoints/resume.ckpt`` at safe points (after the optimiser step, the EMA update and
     the step counters moved) and turns a pending SIGINT/SIGTERM into ``StopRequested`` after saving.
