@@ -131,11 +131,47 @@ def write_release_zarr(path: Path, episodes) -> Path:
 # ---- the release's checkpoint (docs/formats.md §2) ------------------------------------------------------------
 
 
+# ---- test-size image models, as the release's cfg would name them -----------------------------------------
+# timm's own ViT-B/16 CLIP definition (its pre-norm, activation and LayerNorm eps) with only the sizes
+# changed, registered in timm under names a release cfg can carry in ``obs_encoder.model_name``, the way
+# the authors' carries ``vit_base_patch16_clip_224.openai``. Nothing of panoptes decides how they are built.
+TINY_MODEL = "panoptes_test_clip_w48_d2_h2_p16_32.openai"
+OTHER_MODEL = "panoptes_test_clip_w32_d1_h4_p8_32"
+
+
+def _clip_tower(**sizes):
+    from timm.models.vision_transformer import vit_base_patch16_clip_224
+
+    def build(pretrained: bool = False, **kwargs):
+        return vit_base_patch16_clip_224(pretrained=False, **{**kwargs, **sizes})
+
+    return build
+
+
+def _register_test_models() -> None:
+    import timm
+    from timm.models import register_model
+
+    for name, sizes in {
+        TINY_MODEL: {"embed_dim": 48, "depth": 2, "num_heads": 2, "patch_size": 16, "img_size": 32},
+        OTHER_MODEL: {"embed_dim": 32, "depth": 1, "num_heads": 4, "patch_size": 8, "img_size": 32},
+    }.items():
+        arch = name.split(".")[0]
+        if not timm.is_model(arch):
+            fn = _clip_tower(**sizes)
+            fn.__name__ = fn.__qualname__ = arch
+            register_model(fn)
+
+
+_register_test_models()
+
+
 def release_state_dict(
     *,
     n_emb: int = 768,
     vit_width: int = 768,
     vit_depth: int = 12,
+    vit_patch: int = 16,
     img: int = 224,
     n_layers: int = 7,
     n_cam: int = 21,
@@ -155,10 +191,10 @@ def release_state_dict(
     sd = {"_dummy_variable": torch.empty(0), "obs_encoder._dummy_variable": torch.empty(0)}
     sd["model._dummy_variable"] = torch.empty(0)
     vit = "obs_encoder.key_model_map.camera0_rgb."
-    w, n_tok = vit_width, (img // 16) ** 2 + 1
+    w, n_tok = vit_width, (img // vit_patch) ** 2 + 1
     sd[vit + "cls_token"] = r(1, 1, w)
     sd[vit + "pos_embed"] = r(1, n_tok, w)
-    sd[vit + "patch_embed.proj.weight"] = r(w, 3, 16, 16)
+    sd[vit + "patch_embed.proj.weight"] = r(w, 3, vit_patch, vit_patch)
     for norm in ("norm_pre", "norm"):
         sd[vit + f"{norm}.weight"], sd[vit + f"{norm}.bias"] = r(w, std=0.1, mean=1.0), r(w)
     for b in range(vit_depth):
@@ -214,7 +250,7 @@ def release_state_dict(
     return sd
 
 
-def release_cfg(task: str = "sweep") -> dict:
+def release_cfg(task: str = "sweep", model_name: str = "vit_base_patch16_clip_224.openai") -> dict:
     """A resolved workspace cfg with the top-level keys of docs/formats.md §2.2, in their order."""
     cams = {f"camera{i}_rgb": {"shape": [3, 224, 224], "type": "rgb", "horizon": 2} for i in range(21)}
     low = {"joint_pos": [9], "camera_pos": [21, 3], "camera_ori": [21, 6]}
@@ -241,7 +277,7 @@ def release_cfg(task: str = "sweep") -> dict:
             },
             "obs_encoder": {
                 "_target_": "diffusion_policy.model.vision.transformer_obs_encoder.TransformerObsEncoder",
-                "model_name": "vit_base_patch16_clip_224.openai",
+                "model_name": model_name,
                 "pretrained": True,
                 "frozen": False,
                 "transforms": [{"_target_": "torchvision.transforms.ColorJitter", "brightness": [0.7, 1.3]}],
@@ -262,13 +298,16 @@ def release_cfg(task: str = "sweep") -> dict:
     }
 
 
-def write_release_checkpoint(path: Path, state: dict, ema_state: dict | None = None, cfg: dict | None = None) -> Path:
-    """torch.save of the workspace payload with dill, as base_workspace.save_checkpoint writes it (§2.1-2.2)."""
+def write_release_checkpoint(
+    path: Path, state: dict, ema_state: dict | None = None, cfg: dict | None = None, *, model_name: str | None = None
+) -> Path:
+    """torch.save of the workspace payload with dill, as base_workspace.save_checkpoint writes it (§2.1-2.2);
+    ``model_name``: the cfg's image model (default: the release's)."""
     import dill
     import torch
     from omegaconf import OmegaConf
 
-    conf = OmegaConf.create(cfg or release_cfg())
+    conf = OmegaConf.create(cfg or (release_cfg(model_name=model_name) if model_name else release_cfg()))
     OmegaConf.set_struct(conf, True)
     payload = {
         "cfg": conf,

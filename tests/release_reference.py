@@ -2,7 +2,12 @@
 of ``panoptes.policy.release``: images stacked per ``camera{i}_rgb`` key in sorted-key order with time
 inside, poses flattened time-major, the time token appended last, ``cond_pos_emb`` on all 45, torch's
 decoder, diffusers' DDIM. Inputs are what the release's policy took: BGR float images in [0, 1], servo
-joints, stored (interleaved) camera poses."""
+joints, stored (interleaved) camera poses.
+
+The image model is built the way the release's ``TransformerObsEncoder`` builds it, from the model name
+in its cfg: ``timm.create_model(model_name, pretrained=False, global_pool='', num_classes=0)``. timm's
+definition of that name (not panoptes, not this file) fixes its heads, pre-norm, activation and LayerNorm
+eps, so a panoptes encoder that chose any of them differently is seen here."""
 
 from __future__ import annotations
 
@@ -21,18 +26,12 @@ def _sub(sd: dict, prefix: str) -> dict:
 
 
 class ReleaseReference:
-    def __init__(self, sd: dict, *, vit_depth: int, vit_heads: int, n_heads: int) -> None:
-        from timm.models.vision_transformer import VisionTransformer
+    def __init__(self, sd: dict, *, model_name: str, n_heads: int) -> None:
+        import timm
 
         self.sd = sd
-        vit_sd = _sub(sd, "obs_encoder.key_model_map.camera0_rgb.")
-        w = vit_sd["cls_token"].shape[-1]
-        side = int(math.isqrt(vit_sd["pos_embed"].shape[1] - 1)) * 16
-        self.vit = VisionTransformer(
-            img_size=side, patch_size=16, embed_dim=w, depth=vit_depth, num_heads=vit_heads,
-            pre_norm=True, num_classes=0, global_pool="",
-        ).eval()  # fmt: skip
-        self.vit.load_state_dict(vit_sd, strict=True)
+        self.vit = timm.create_model(model_name=model_name, pretrained=False, global_pool="", num_classes=0).eval()
+        self.vit.load_state_dict(_sub(sd, "obs_encoder.key_model_map.camera0_rgb."), strict=True)
         n_emb = sd["model.pos_emb"].shape[-1]
         n_layers = len({k.split(".")[3] for k in sd if k.startswith("model.decoder.layers.")})
         layer = nn.TransformerDecoderLayer(

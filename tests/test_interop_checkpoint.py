@@ -21,7 +21,14 @@ from panoptes.policy.inference import InferenceConfig, InferenceEngine
 from panoptes.policy.release import RELEASE_CAMERAS, ReleasePolicy, lexicographic_camera_order
 from panoptes.robot import get_robot
 from panoptes.training.checkpoint import load_policy
-from release_fixtures import mujoco_camera_poses, release_state_dict, write_release_checkpoint
+from release_fixtures import (
+    OTHER_MODEL,
+    TINY_MODEL,
+    mujoco_camera_poses,
+    release_cfg,
+    release_state_dict,
+    write_release_checkpoint,
+)
 from release_reference import ReleaseReference
 
 TINY = {"n_emb": 64, "vit_width": 48, "vit_depth": 2, "img": 32, "n_layers": 2}
@@ -40,7 +47,8 @@ def tiny_state():
 @pytest.fixture(scope="module")
 def imported(tiny_state, robot, tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpt")
-    src = write_release_checkpoint(d / "sweep.ckpt", release_state_dict(**TINY, seed=2), ema_state=tiny_state)
+    model = release_state_dict(**TINY, seed=2)
+    src = write_release_checkpoint(d / "sweep.ckpt", model, ema_state=tiny_state, model_name=TINY_MODEL)
     return import_release_checkpoint(src, d / "sweep-panoptes.ckpt", robot)
 
 
@@ -71,13 +79,19 @@ def test_every_tensor_is_loaded_and_none_is_missing(imported, tiny_state):
 def test_a_leftover_a_missing_and_a_misshapen_key_are_refused(tiny_state, robot, tmp_path):
     extra = dict(tiny_state, **{"model.cond_obs_emb.weight": torch.zeros(64, 64)})
     with pytest.raises(ReleaseCheckpointError, match=r"1 left over.*model\.cond_obs_emb\.weight"):
-        import_release_checkpoint(write_release_checkpoint(tmp_path / "a.ckpt", extra), tmp_path / "a.out", robot)
+        import_release_checkpoint(
+            write_release_checkpoint(tmp_path / "a.ckpt", extra, model_name=TINY_MODEL), tmp_path / "a.out", robot
+        )
     fewer = {k: v for k, v in tiny_state.items() if k != "model.head.bias"}
     with pytest.raises(ReleaseCheckpointError, match=r"1 missing.*transformer\.head\.bias"):
-        import_release_checkpoint(write_release_checkpoint(tmp_path / "b.ckpt", fewer), tmp_path / "b.out", robot)
+        import_release_checkpoint(
+            write_release_checkpoint(tmp_path / "b.ckpt", fewer, model_name=TINY_MODEL), tmp_path / "b.out", robot
+        )
     wrong = dict(tiny_state, **{"model.ln_f.bias": torch.zeros(63)})
     with pytest.raises(ReleaseCheckpointError, match="1 of the wrong shape"):
-        import_release_checkpoint(write_release_checkpoint(tmp_path / "c.ckpt", wrong), tmp_path / "c.out", robot)
+        import_release_checkpoint(
+            write_release_checkpoint(tmp_path / "c.ckpt", wrong, model_name=TINY_MODEL), tmp_path / "c.out", robot
+        )
     assert not list(tmp_path.glob("*.out"))
 
 
@@ -126,7 +140,7 @@ def _inputs(robot, B=2, T=2, side=32, seed=0):
 
 def test_forward_pass_matches_the_release_derivation(imported, tiny_state, robot):
     policy = load_policy(imported.out).policy
-    ref = ReleaseReference(tiny_state, vit_depth=2, vit_heads=2, n_heads=8)
+    ref = ReleaseReference(tiny_state, model_name=TINY_MODEL, n_heads=8)
     ours, theirs = _inputs(robot)
     with torch.no_grad():
         memory, mask = policy.observation_memory(ours)
@@ -148,6 +162,62 @@ def test_forward_pass_matches_the_release_derivation(imported, tiny_state, robot
         assert (policy.observation_memory(ours)[0] - want).abs().max() > 0.01  # 500x the tolerance above
 
 
+def test_the_vit_is_the_model_the_cfg_names_with_its_layernorm_eps(imported, tiny_state, robot):
+    """The class features of the imported ViT against timm's own build of the named model; with timm's
+    default ViT LayerNorm (eps 1e-6) instead of CLIP's (1e-5) they are 300x the tolerance apart."""
+    policy = load_policy(imported.out).policy
+    ref = ReleaseReference(tiny_state, model_name=TINY_MODEL, n_heads=8)
+    x = torch.rand(6, 3, 32, 32, generator=torch.Generator().manual_seed(3))  # normalised BGR, any values
+    with torch.no_grad():
+        ours, theirs = policy.encoder(x), ref.vit(x)[:, 0]
+    torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
+    assert {m.eps for m in policy.encoder.modules() if isinstance(m, torch.nn.LayerNorm)} == {1e-5}
+    assert any("LayerNorm eps 1e-05" in n and TINY_MODEL in n for n in imported.notes), imported.notes
+
+
+def test_another_vit_shape_is_built_from_the_cfg(robot, tmp_path):
+    """Width 32, one block, 4 heads, patch 8: what the cfg's model name says, not a list of known widths."""
+    shape = {"n_emb": 64, "vit_width": 32, "vit_depth": 1, "vit_patch": 8, "img": 32, "n_layers": 1}
+    state = release_state_dict(**shape, seed=4)
+    src = write_release_checkpoint(tmp_path / "other.ckpt", state, model_name=OTHER_MODEL)
+    result = import_release_checkpoint(src, tmp_path / "other-panoptes.ckpt", robot)
+    assert result.accounting.ok, result.accounting.summary()
+    policy = load_policy(result.out).policy
+    ref = ReleaseReference(state, model_name=OTHER_MODEL, n_heads=8)
+    ours, theirs = _inputs(robot, seed=1)
+    with torch.no_grad():
+        memory, _ = policy.observation_memory(ours)
+    torch.testing.assert_close(
+        memory, ref.condition(theirs) + state["model.cond_pos_emb"][:, :44], atol=2e-5, rtol=1e-4
+    )
+    assert policy.encoder.backbone.blocks[0].attn.num_heads == 4
+
+
+@pytest.mark.parametrize(
+    "model_name,match",
+    [
+        ("vit_nonexistent_patch16_224.openai", r"'vit_nonexistent_patch16_224\.openai'.*has no model"),
+        ("resnet18.a1_in1k", r"'resnet18\.a1_in1k' builds a timm ResNet, not a ViT"),
+        ("vit_base_patch16_clip_224.openai", r"'vit_base_patch16_clip_224\.openai'.*not that model's: width 48 "
+                                             r"\(the model's 768\), depth 2 \(the model's 12\)"),
+        (OTHER_MODEL, rf"'{OTHER_MODEL}'.*width 48 \(the model's 32\)"),
+    ],
+)  # fmt: skip
+def test_an_image_model_that_cannot_be_built_is_refused_with_its_name(tiny_state, robot, tmp_path, model_name, match):
+    src = write_release_checkpoint(tmp_path / "x.ckpt", tiny_state, model_name=model_name)
+    with pytest.raises(ReleaseCheckpointError, match=match):
+        import_release_checkpoint(src, tmp_path / "x.out", robot)
+    assert not (tmp_path / "x.out").exists()
+
+
+def test_a_cfg_without_a_model_name_uses_the_release_default_and_says_so(tiny_state, robot, tmp_path):
+    cfg = release_cfg()
+    del cfg["policy"]["obs_encoder"]["model_name"]
+    src = write_release_checkpoint(tmp_path / "x.ckpt", tiny_state, cfg=cfg)
+    with pytest.raises(ReleaseCheckpointError, match=r"'vit_base_patch16_clip_224\.openai'.*width 48"):
+        import_release_checkpoint(src, tmp_path / "x.out", robot)
+
+
 def test_the_imported_policy_runs_in_sim_eval(imported, tmp_path):
     from panoptes.sim.evaluate import EvalConfig, evaluate
 
@@ -159,7 +229,7 @@ def test_the_imported_policy_runs_in_sim_eval(imported, tmp_path):
 
 
 def test_cli_checkpoint_import(tiny_state, tmp_path, capsys):
-    src = write_release_checkpoint(tmp_path / "sweep.ckpt", tiny_state)
+    src = write_release_checkpoint(tmp_path / "sweep.ckpt", tiny_state, model_name=TINY_MODEL)
     assert main(["checkpoint", "import", "robopanoptes", str(src), "--out", str(tmp_path / "p.ckpt")]) == 0
     text = capsys.readouterr().out
     assert "0 left over, 0 missing" in text and (tmp_path / "p.ckpt").exists()

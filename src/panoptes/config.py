@@ -73,6 +73,7 @@ class EncoderConfig:
     frozen: bool = True
     weights: str | None = None  # local weights file, or "random"; see each encoder's docs for the env variable
     input_size: int | None = None  # override the encoder spec's input size (smaller = faster CPU runs)
+    timm_model: str | None = None  # release-vit only: the timm architecture the release's cfg names
 
     def __post_init__(self) -> None:
         if self.input_size is not None and self.input_size < 1:

@@ -254,17 +254,52 @@ def _find(cfg: dict[str, Any], names: tuple[str, ...]) -> Any:
     return walk(cfg.get("policy", {}))
 
 
+def _image_model(ckpt: ReleaseCheckpoint, state: dict[str, torch.Tensor], notes: list[str]):
+    """The ViT the release's cfg names (``policy.obs_encoder.model_name``), as timm defines it, checked
+    against the weights: width, depth, patch and token count must be the named model's."""
+    from panoptes.encoders.release_vit import RELEASE_DEFAULT_MODEL, vit_architecture
+    from panoptes.errors import ConfigError
+
+    name = _find(ckpt.cfg, ("model_name",))
+    if name is None:
+        name = f"{RELEASE_DEFAULT_MODEL}.openai"
+        notes.append(f"cfg names no image model: using {name} (the release's TransformerObsEncoder default)")
+    try:
+        arch = vit_architecture(str(name))
+    except ConfigError as e:
+        raise ReleaseCheckpointError(f"{ckpt.path}: {e}") from None
+    vit = "obs_encoder.key_model_map.camera0_rgb."
+    proj = state[vit + "patch_embed.proj.weight"]
+    weights = {
+        "width": int(state[vit + "cls_token"].shape[-1]),
+        "depth": len({k.split(".")[4] for k in state if k.startswith(vit + "blocks.")}),
+        "patch": int(proj.shape[-1]),
+        "tokens": int(state[vit + "pos_embed"].shape[1]),
+    }
+    named = {k: getattr(arch, k) for k in weights}
+    if weights != named:
+        differ = ", ".join(f"{k} {weights[k]} (the model's {named[k]})" for k in weights if weights[k] != named[k])
+        raise ReleaseCheckpointError(
+            f"{ckpt.path}: its cfg names the image model {name!r}, but its ViT weights are not that model's: {differ}"
+        )
+    notes.append(
+        f"image model {name}: timm's {arch.model}, width {arch.width}, depth {arch.depth}, {arch.heads} heads, "
+        f"patch {arch.patch}, {arch.image_size} px, LayerNorm eps {arch.norm_eps:g}"
+    )
+    return arch
+
+
 def experiment_for(
     ckpt: ReleaseCheckpoint, state: dict[str, torch.Tensor], n_cameras: int
 ) -> tuple[ExperimentConfig, list[str]]:
-    """The panoptes experiment that rebuilds the release's network: sizes from the tensors' shapes,
+    """The panoptes experiment that rebuilds the release's network: the ViT its cfg names (checked
+    against the weights), the decoder's sizes from the tensors' shapes,
     the head count and schedule from the release's cfg where it says. Returns notes on each choice."""
     notes: list[str] = []
     try:
         pos_emb, cond = state["model.pos_emb"], state["model.cond_pos_emb"]
         d_ff = state["model.decoder.layers.0.linear1.weight"].shape[0]
-        vit_width = state["obs_encoder.key_model_map.camera0_rgb.cls_token"].shape[-1]
-        vit_side = state["obs_encoder.key_model_map.camera0_rgb.pos_embed"].shape[1] - 1
+        vit = _image_model(ckpt, state, notes)
     except KeyError as e:
         raise ReleaseCheckpointError(f"{ckpt.path}: the state dict lacks {e}; is it the release's policy?") from None
     if sum(k.startswith("obs_encoder.key_model_map.") and k.endswith(".cls_token") for k in state) != 1:
@@ -282,10 +317,6 @@ def experiment_for(
     if heads is None:
         heads = 8
         notes.append("cfg names no decoder head count: using 8 (docs/robot.md, the release's setting)")
-    encoder = {768: "release-vit-b16", 48: "release-vit-tiny"}.get(int(vit_width))
-    if encoder is None:
-        raise ReleaseCheckpointError(f"{ckpt.path}: a {vit_width}-wide ViT is not one panoptes builds (768: ViT-B/16)")
-    side = int(round(vit_side**0.5)) * 16
     scheduler = (ckpt.cfg.get("policy") or {}).get("noise_scheduler") or {}
     steps = (ckpt.cfg.get("policy") or {}).get("num_inference_steps") or 16
     from panoptes.config import experiment_from_dict
@@ -294,7 +325,13 @@ def experiment_for(
         {
             "name": f"robopanoptes-release-{ckpt.cfg.get('task_name') or ckpt.path.stem}",
             "task": str(ckpt.cfg.get("task_name") or "sweep"),
-            "encoder": {"name": encoder, "weights": "random", "frozen": True, "input_size": side},
+            "encoder": {
+                "name": "release-vit",
+                "timm_model": vit.model,
+                "weights": "random",
+                "frozen": True,
+                "input_size": vit.image_size,
+            },
             "observation": {"variant": "whole-body", "center_crop": True},
             "policy": {
                 "arch": "robopanoptes-release",

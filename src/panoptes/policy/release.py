@@ -22,10 +22,11 @@ because the weights were trained with them:
 How the equivalence was verified (tests/test_interop_checkpoint.py): a checkpoint is built in the
 release's layout from docs/formats.md's key table (random values; torch.save with dill, an OmegaConf cfg) and
 imported; an independent re-derivation of the release's forward pass from docs/formats.md
-(tests/release_reference.py: images stacked per ``camera{i}_rgb`` key in sorted order with time inside, a
-fresh timm ViT and torch decoder loaded from the raw release keys, the time token appended last, MuJoCo's
-camera poses in the stored interleaved layout, diffusers' DDIM) gets the release's inputs (BGR floats,
-servo radians); this policy gets panoptes' (RGB uint8, model radians, its own FK). The memory tokens agree
+(tests/release_reference.py: images stacked per ``camera{i}_rgb`` key in sorted order with time inside, the
+ViT built as the release builds it, ``timm.create_model`` of the model name in the checkpoint's cfg, and a
+torch decoder, both loaded from the raw release keys, the time token appended last, MuJoCo's camera poses in
+the stored interleaved layout, diffusers' DDIM) gets the release's inputs (BGR floats, servo radians); this
+policy gets panoptes' (RGB uint8, model radians, its own FK). The memory tokens agree
 to 2e-5 and the sampled actions, with the same noise, to 1e-4, through ``predict_action`` and through
 ``InferenceEngine`` (exact and cached-K/V paths); with panoptes' own pairing the tokens differ by 0.08.
 Not yet checked against a checkpoint written by the authors' code (none was reachable here).
