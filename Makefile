@@ -75,10 +75,21 @@ ablations: $(STAMP) ## The paper's variants x 3 seeds, trained + evaluated (Ray;
 	$(PANOPTES) report $(if $(MLFLOW_URI),--mlflow-uri $(MLFLOW_URI)) --html outputs/report/report.html
 
 .PHONY: interop-check
-LEROBOT_VENV ?= .venv-lerobot
-interop-check: $(STAMP) ## LeRobot's own library loads our export and its datasets import (own venv; downloads lerobot)
-	test -x $(LEROBOT_VENV)/bin/python || python3 -m venv $(LEROBOT_VENV)
-	$(LEROBOT_VENV)/bin/python -m pip install -q lerobot
+# The LeRobot our export targets (LeRobotDataset v3.0), which needs Python >= 3.12. uv (from PyPI) makes
+# its venv with LEROBOT_PYTHON: a version (uv uses a matching python on the PATH, or downloads a build of
+# it) or the path of an interpreter. Where only package registries are reachable, uv cannot download
+# one: give LEROBOT_PYTHON=/path/to/python3.12 (or 3.13).
+LEROBOT_VERSION ?= 0.6.1
+LEROBOT_PYTHON  ?= 3.12
+LEROBOT_VENV    ?= .venv-lerobot
+UV              := $(VENV)/bin/uv
+interop-check: $(STAMP) ## LeRobot 0.6.1's own library loads our export and its datasets import (own venv)
+	test -x $(UV) || $(PIPC) uv
+	$(LEROBOT_VENV)/bin/python -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null || \
+	  { rm -rf $(LEROBOT_VENV) && $(UV) venv -q --python $(LEROBOT_PYTHON) $(LEROBOT_VENV); }
+	$(UV) pip install --python $(LEROBOT_VENV)/bin/python -q "lerobot==$(LEROBOT_VERSION)"
+	$(LEROBOT_VENV)/bin/python -c "import importlib.metadata as m, sys; v = m.version('lerobot'); \
+	  sys.exit(0 if v == '$(LEROBOT_VERSION)' else f'lerobot {v} in $(LEROBOT_VENV), not $(LEROBOT_VERSION)')"
 	MUJOCO_GL=$(MUJOCO_GL) bash tests/interop/lerobot_check.sh $(PY) $(LEROBOT_VENV)/bin/python
 
 .PHONY: bench

@@ -169,3 +169,26 @@ def test_cli_export_and_info(shards, tmp_path, capsys):
     assert info["cameras"] == [f"observation.images.{c}" for c in CAMERAS]
     with pytest.raises(FileExistsError, match="must be new"):
         export_lerobot(shards, out)
+
+
+def test_interop_check_pins_the_lerobot_the_export_targets(tmp_path):
+    """`make interop-check` installs exactly the LeRobot whose v3.0 layout the export writes (formats.md
+    §3: LeRobot 0.6.1), into a venv of a Python that can run it (>= 3.12), not whatever pip picks."""
+    import shutil
+    import subprocess
+
+    from panoptes.interop.lerobot import CODEBASE_VERSION
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    root = Path(__file__).resolve().parents[1]
+    # -n: print the recipe only; a fake venv stands in for the installed one, so nothing is run
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / ".installed").write_text("")
+    out = subprocess.run(["make", "-n", "-C", str(root), "interop-check", f"VENV={venv}", "LEROBOT_VENV=lr"],
+                         capture_output=True, text=True, check=True).stdout  # fmt: skip
+    assert CODEBASE_VERSION == "v3.0"
+    assert '"lerobot==0.6.1"' in out and "pip install -q lerobot\n" not in out, out
+    assert f"{venv}/bin/uv venv -q --python 3.12 lr" in out, out
+    assert "sys.version_info < (3, 12)" in out and "not 0.6.1" in out
