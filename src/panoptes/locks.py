@@ -5,7 +5,9 @@ result folder (``sim/evaluate.py``) are each written by one process at a time. `
 non-blocking ``fcntl.flock`` on the folder itself (no file is added to it); the kernel drops it when
 the process dies, SIGKILL included, so there is never a stale lock to clean up. Users in the same
 process share the lock (a dataset opened by two writers of one collection, an evaluation run by a
-training callback). Forked children (DataLoader workers) inherit it with the descriptor.
+training callback). A forked child (a DataLoader worker) closes its inherited copies at once: it
+never holds a folder, so a worker outliving a killed parent for a moment does not block the next
+run, and ``/proc/locks`` names the process that took the lock.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ class FolderLock:
     """An exclusive ``flock`` on a folder, counted per process; ``release`` once per ``acquire``."""
 
     _held: dict[Path, FolderLock] = {}
+    _fork_hook = False
 
     def __init__(self, path: Path, fd: int) -> None:
         self.path, self.fd, self.users = path, fd, 0
@@ -32,6 +35,9 @@ class FolderLock:
         key = Path(root).resolve()
         lock = cls._held.get(key)
         if lock is None:
+            if not cls._fork_hook:
+                os.register_at_fork(after_in_child=cls._forget_in_child)
+                cls._fork_hook = True
             fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -42,6 +48,13 @@ class FolderLock:
             lock = cls._held[key] = cls(key, fd)
         lock.users += 1
         return lock
+
+    @classmethod
+    def _forget_in_child(cls) -> None:
+        for lock in cls._held.values():
+            os.close(lock.fd)  # the parent's descriptor keeps the lock
+            lock.users = 0
+        cls._held.clear()
 
     def release(self) -> None:
         if self.users == 0:

@@ -6,7 +6,7 @@ episode is committed, so a crash or Ctrl-C never leaves a half episode behind an
 episodes already written. The manifest is rewritten atomically after every commit; should it be lost
 or lag behind, it is rebuilt from the per-episode sidecar files on the next open.
 
-**One folder, one writer.** A writer holds an exclusive OS lock (``fcntl.flock`` on the folder,
+**One folder, one writer.** A writer holds an exclusive OS lock (``panoptes.locks``: ``fcntl.flock`` on the folder,
 released by the kernel when the process dies) for as long as it lives; a writer in another process is
 refused with the holder's pid. Writers in the same process share the lock. Only temporary files of
 processes that are gone are swept.
