@@ -109,11 +109,8 @@ def test_two_sim_evals_into_one_folder_the_second_is_refused_with_the_pid(tmp_pa
     command = ["sim", "eval", "--checkpoint", "expert", "--episodes", "50", "--out", str(out), "--mlflow-uri",
                f"sqlite:///{tmp_path}/mlflow.db", "--no-sheets", *FAST]  # fmt: skip
     first = start(command)
-    deadline = time.monotonic() + 120
-    while not ledger_episodes(out):  # it holds the folder
-        assert first.poll() is None and time.monotonic() < deadline, first.communicate()
-        time.sleep(0.05)
-    second = start(command)
+    wait_for(out, "*/episode000_*.mp4", first)  # it is writing the folder
+    second = start([*command, "--episodes", "1"])  # the same result folder (task, scenario, variant)
     _, stderr = second.communicate(timeout=120)
     first.send_signal(signal.SIGTERM)
     first.communicate(timeout=60)
