@@ -59,8 +59,21 @@ def vit_architecture(model_name: str) -> ViTArchitecture:
     """The architecture timm builds for ``model_name``, read off a model on the meta device (no memory,
     no weights). Raises ``ConfigError`` naming the model when timm has none of that name or it is not a
     ViT with a class token (the only image model the release's token layout uses)."""
-    import timm
     import torch
+
+    with torch.device("meta"):
+        model = _create_vit(model_name, global_pool="")
+    return ViTArchitecture(
+        model=timm_architecture(model_name), width=int(model.embed_dim), depth=len(model.blocks), heads=int(model.blocks[0].attn.num_heads),
+        patch=int(model.patch_embed.patch_size[0]), image_size=int(model.patch_embed.img_size[0]),
+        tokens=int(model.pos_embed.shape[1]), norm_eps=float(model.norm.eps),
+    )  # fmt: skip
+
+
+def _create_vit(model_name: str, **kwargs):
+    """``timm.create_model(model_name, pretrained=False, num_classes=0, **kwargs)``, refused with the
+    name when timm has no such model or it is not a ViT with a class token."""
+    import timm
     from timm.models.vision_transformer import VisionTransformer
 
     arch = timm_architecture(model_name)
@@ -69,35 +82,25 @@ def vit_architecture(model_name: str) -> ViTArchitecture:
             f"image model {model_name!r}: timm {timm.__version__} has no model {arch!r}; "
             "the release names a timm ViT such as 'vit_base_patch16_clip_224.openai'"
         )
-    with torch.device("meta"):
-        model = timm.create_model(arch, pretrained=False, num_classes=0, global_pool="")
+    model = timm.create_model(arch, pretrained=False, num_classes=0, **kwargs)
     if not isinstance(model, VisionTransformer) or model.cls_token is None:
         raise ConfigError(
             f"image model {model_name!r} builds a timm {type(model).__name__}, not a ViT with a class token: "
             "panoptes runs the release's ViT encoders only (their feature is the class token)"
         )
-    return ViTArchitecture(
-        model=arch, width=int(model.embed_dim), depth=len(model.blocks), heads=int(model.blocks[0].attn.num_heads),
-        patch=int(model.patch_embed.patch_size[0]), image_size=int(model.patch_embed.img_size[0]),
-        tokens=int(model.pos_embed.shape[1]), norm_eps=float(model.norm.eps),
-    )  # fmt: skip
+    return model
 
 
 def _release_vit(cfg: EncoderConfig, model_name: str) -> VisionEncoder:
-    import timm
-
     if cfg.weights is None:
         raise MissingFileError(
             f"encoder {cfg.name!r} has no weights of its own: they come with the release checkpoint. Import it "
             "with `panoptes checkpoint import robopanoptes sweep.ckpt --out sweep-panoptes.ckpt`, or set "
             "encoder.weights to a file holding the ViT's state dict (encoder.weights=random for tests)"
         )
-    vit_architecture(model_name)  # refuses a name timm lacks, or a model that is not a class-token ViT
     size = {} if cfg.input_size is None else {"img_size": cfg.input_size}
-    # the release's own call (global_pool '' then token 0; "token" pools the same token)
-    backbone = timm.create_model(
-        timm_architecture(model_name), pretrained=False, num_classes=0, global_pool="token", **size
-    )
+    # the release's own call (its global_pool '' and then token 0; "token" pools the same token)
+    backbone = _create_vit(model_name, global_pool="token", **size)
     spec = EncoderSpec(
         input_size=int(backbone.patch_embed.img_size[0]), mean=IMAGENET_MEAN, std=IMAGENET_STD,
         colour_order="BGR", feature_dim=int(backbone.embed_dim),
