@@ -16,6 +16,7 @@ from contextlib import ExitStack
 from typing import Any
 
 from panoptes import threads
+from panoptes.cli.serve_cmd import serve_arguments
 from panoptes_hw.config import InterruptChoice, load_hardware_config
 
 
@@ -265,13 +266,25 @@ def cmd_rollout(args) -> int:
     robot = _robot(cfg)
     if args.duration:
         cfg.rollout.max_duration_s = args.duration
-    from panoptes.policy.inference import InferenceEngine
+    from panoptes.cli.serve_cmd import policy_choice
 
+    checkpoint = policy_choice(args)
     # threads from the free cores (or --threads / OMP_NUM_THREADS), then the runner's ticks follow the
     # load (threads.govern); without a choice torch takes every core and spins on the ones another job holds
     threads.configure(args.threads, why="rollout")
-    loaded = load_policy(args.checkpoint, robot=robot)
-    policy = InferenceEngine(loaded.policy)  # the same fast path as `panoptes sim eval` and `bench inference`
+    if checkpoint is None:  # the policy runs in `panoptes serve` elsewhere; every action is checked here
+        from panoptes.serve.client import RemotePolicy
+
+        policy = RemotePolicy.connect(
+            args.policy_server, robot, token_file=args.token_file, timeout_s=args.policy_timeout
+        )
+        blink_mode, source = policy.blink_mode, f"policy server {args.policy_server}"
+    else:
+        from panoptes.policy.inference import InferenceEngine
+
+        loaded = load_policy(checkpoint, robot=robot)
+        policy = InferenceEngine(loaded.policy)  # the same fast path as `panoptes sim eval` and `bench inference`
+        blink_mode, source = loaded.cfg.blink.mode.value, str(checkpoint)
     record = args.record or cfg.rollout.record
     stream = None
     if record:
@@ -294,7 +307,7 @@ def cmd_rollout(args) -> int:
                 config=cfg.rollout,
                 clock=MonotonicClock(),
                 events=events,
-                blink_mode=loaded.cfg.blink.mode.value,
+                blink_mode=blink_mode,
                 stream=stream,
             )
     except KeyboardInterrupt as e:
@@ -309,7 +322,7 @@ def cmd_rollout(args) -> int:
                 if clean
                 else _ask_keep(f"rollout {stream.episode_id} did not end normally.", cfg.teleop.on_interrupt)
             )
-            entry = stream.finish(keep, {"source": "rollout", "checkpoint": str(args.checkpoint)})
+            entry = stream.finish(keep, {"source": "rollout", "checkpoint": source})
             print(f"{'saved' if entry else 'discarded'} rollout {stream.episode_id} in {record}", file=sys.stderr)
         stream.close()
     if result is not None:
@@ -327,6 +340,10 @@ def cmd_rollout(args) -> int:
         )
     if error is not None:
         _print_error(error)
+        from panoptes.errors import PolicyUnavailable
+
+        if isinstance(error, PolicyUnavailable):  # the runner held the measured pose; disconnect confirmed torque off
+            print("the follower held where it was when the chunks stopped; its torque is off", file=sys.stderr)
         return 1
     return _interrupt_code(interrupted) if interrupted is not None else 0
 
@@ -501,7 +518,8 @@ def register(subparsers) -> None:
 
     roll = subparsers.add_parser("rollout", help="run a trained policy on the real robot")
     _common(roll)
-    roll.add_argument("--checkpoint", required=True, help="a panoptes checkpoint (.ckpt)")
+    roll.add_argument("--checkpoint", help="a panoptes checkpoint (.ckpt)")
+    serve_arguments(roll)
     roll.add_argument("--record", help="record the rollout into this dataset folder (same shard format)")
     roll.add_argument("--task", help="task name stored with the recording")
     roll.add_argument("--duration", type=float, help="seconds (default: rollout.max_duration_s)")

@@ -37,3 +37,8 @@ class DataError(UserError, ValueError):
 
 class BusyError(UserError, RuntimeError):
     """Another process holds a resource this one needs (a dataset folder being written)."""
+
+
+class PolicyUnavailable(UserError, ConnectionError):
+    """The policy gave no usable chunk in time (a policy server slow, gone, or answering nonsense).
+    The runner holds the follower where it is and stops; the message names the policy's source."""

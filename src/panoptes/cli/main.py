@@ -35,6 +35,7 @@ BUILTIN_COMMANDS = (
     "panoptes.cli.bench",
     "panoptes.cli.data_cmd",
     "panoptes.cli.checkpoint_cmd",
+    "panoptes.cli.serve_cmd",
 )
 ENTRY_POINT_GROUP = "panoptes.cli"
 DEBUG_ENV = "PANOPTES_DEBUG"

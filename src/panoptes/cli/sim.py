@@ -9,6 +9,7 @@ import sys
 import yaml
 
 from panoptes import threads
+from panoptes.cli.serve_cmd import policy_choice, serve_arguments
 from panoptes.errors import ConfigError
 from panoptes.signals import exit_code, signal_name
 
@@ -33,9 +34,8 @@ def register(subparsers) -> None:
     c.set_defaults(func=_collect)
 
     e = sub.add_parser("eval", help="closed-loop rollouts of a policy under a scenario")
-    e.add_argument(
-        "--checkpoint", required=True, help="checkpoint path, or `expert` / `do-nothing` for the reference rows"
-    )
+    e.add_argument("--checkpoint", help="checkpoint path, or `expert` / `do-nothing` for the reference rows")
+    serve_arguments(e)
     e.add_argument("--task", default="sweep", help="task name (see `panoptes list`)")
     e.add_argument("--scenario", default="nominal", help="nominal, camera-dropout, camera-latency, unseen-colours, ...")
     e.add_argument("--episodes", type=int, default=10, help="rollouts")
@@ -105,14 +105,16 @@ def _eval(args: argparse.Namespace) -> int:
     default_gl()
     from panoptes.sim.evaluate import EvalConfig, evaluate
 
+    spec = policy_choice(args)
     cfg = EvalConfig(
         task=args.task, scenario=args.scenario, episodes=args.episodes, seed=args.seed, width=args.size,
         height=args.size, task_overrides=parse_sets(args.set), out_dir=args.out, mlflow_uri=args.mlflow_uri,
         experiment=args.experiment, variant=args.variant, T_a=args.T_a, asynchronous=args.asynchronous,
-        sheets=not args.no_sheets, precision=args.precision,
+        sheets=not args.no_sheets, precision=args.precision, policy_server=args.policy_server,
+        token_file=args.token_file, policy_timeout_s=args.policy_timeout,
     )  # fmt: skip
     threads.from_args(args, "evaluation")
-    r = evaluate(args.checkpoint, cfg)
+    r = evaluate(spec, cfg)
     json.dump({k: r[k] for k in ("task", "scenario", "variant", "score_mean", "score_std", "success_rate", "json")},
               sys.stdout, indent=1)  # fmt: skip
     print()

@@ -11,7 +11,10 @@ The actions are spaced at the observation rate (10 Hz, as recorded) and executed
   inference thread when asynchronous): the chunk call then encodes only the newest step;
 - every target is clamped to the joint limits and to a maximum joint speed;
 - ``estop`` is polled every control tick; when it returns True the runner holds the measured
-  position, calls ``on_estop`` (the hardware layer turns torque off there) and stops.
+  position, calls ``on_estop`` (the hardware layer turns torque off there) and stops;
+- a policy that raises ``panoptes.errors.PolicyUnavailable`` (a policy server slow or gone) gets the
+  same hold: the runner commands the measured position, notes why in ``RunStats.held``, and re-raises
+  (torque goes off where the caller's context ends, as for any fault).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from panoptes import threads
+from panoptes.errors import PolicyUnavailable
 from panoptes.interfaces import Clock, JointSink
 from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS, PolicyObservation, RuntimeObservation
 from panoptes.runtime.observer import ObservationAssembler
@@ -84,6 +88,7 @@ class RunStats:
     prefetches: int = 0  # observation steps handed to ``policy.prefetch`` ahead of their chunk
     prefetch_s: list[float] = field(default_factory=list)
     estopped: bool = False
+    held: str | None = None  # why the runner held the follower and stopped (the policy gave no chunk)
 
 
 def policy_input(obs: RuntimeObservation) -> PolicyObservation:
@@ -180,9 +185,13 @@ class ChunkRunner:
                 next_obs += dt_a
                 while next_obs <= t:
                     next_obs += dt_a
-            chunk = self._next_chunk(chunk, t, dt_a)
-            if observed:
-                self._maybe_prefetch(chunk, t, dt_a)
+            try:
+                chunk = self._next_chunk(chunk, t, dt_a)
+                if observed:
+                    self._maybe_prefetch(chunk, t, dt_a)
+            except PolicyUnavailable as e:
+                self._hold(e)
+                raise
             now = clock.now()  # later than t when inference ran on this thread: act for the present
             target = self._target(chunk, max(t, now), dt_a)
             target = self._limit(target, last, dt_c)
@@ -289,6 +298,12 @@ class ChunkRunner:
         if self.on_estop is not None:
             self.on_estop()
 
+    def _hold(self, why: BaseException) -> None:
+        """The policy gave no chunk: stay where the follower is (not where the last chunk was going)."""
+        self.stats.held = str(why)
+        hold = np.asarray(self.assembler.joints.read_joints().position, dtype=float)
+        self.sink.command_joints(np.clip(hold, self.limits[:, 0], self.limits[:, 1]))
+
     # ---- the inference worker ------------------------------------------------------------------
     def _request(self, obs_time: float, obs: dict) -> None:
         self._pending = (obs_time, obs)
@@ -312,12 +327,18 @@ class ChunkRunner:
     def _raise_worker_error(self) -> None:
         if self._error is not None:
             err, self._error = self._error, None
+            if isinstance(err, PolicyUnavailable):  # its own message names the source; the caller holds
+                raise err
             raise RuntimeError(f"policy inference failed: {err}") from err
 
     def _join(self) -> None:
         if self._worker is not None:
             self._worker.join(timeout=30)
-        self._raise_worker_error()
+        try:
+            self._raise_worker_error()
+        except PolicyUnavailable as e:
+            self._hold(e)
+            raise
 
 
 class HoldPolicy:

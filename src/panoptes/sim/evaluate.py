@@ -5,9 +5,10 @@ the FrameSource/JointSource/JointSink, camera faults wrap its frames (runtime/fa
 observation assembler and chunk runner (runtime/) drive the policy. The result goes to a JSON file,
 to MLflow, and each episode gets a contact sheet of top-down frames (PNG) a person can look at.
 
-The policy is a checkpoint path, an object with the ChunkPolicy protocol, or one of the reference
+The policy is a checkpoint path, an object with the ChunkPolicy protocol, one of the reference
 rows: ``expert`` (the scripted expert with privileged state, the upper bound) and ``do-nothing``
-(holds its pose, the lower bound).
+(holds its pose, the lower bound), or, with ``EvalConfig.policy_server``, a policy server
+(``panoptes serve``) reached through ``panoptes.serve.client.RemotePolicy``.
 """
 
 from __future__ import annotations
@@ -61,10 +62,15 @@ class EvalConfig:
     max_frame_age_s: float = 1.0
     blink_mode: str | None = None  # default: the checkpoint's; "mask" for reference rows
     tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags, e.g. the training seed
+    policy_server: str | None = None  # HOST:PORT of `panoptes serve`, in place of a checkpoint
+    token_file: str | None = None  # the server's token (default: $PANOPTES_SERVE_TOKEN)
+    policy_timeout_s: float = 3.0  # a chunk not answered by then: the episode holds and stops
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.policy_timeout_s <= 0:
+            raise ValueError(f"policy_timeout_s must be > 0, got {self.policy_timeout_s}")
         get_scenario(self.scenario)  # raises with the known names
 
 
@@ -84,6 +90,14 @@ def resolve_policy(
     spec: str | ChunkPolicy, cfg: EvalConfig
 ) -> tuple[ChunkPolicy | str, str, str, RobotDescription | None]:
     """-> (policy or reference name, variant label, blink mode, the robot a checkpoint was trained for)."""
+    if cfg.policy_server:
+        from panoptes.serve.client import RemotePolicy
+
+        robot = get_robot(cfg.robot)  # its joint limits check every action the server sends
+        remote = RemotePolicy.connect(
+            cfg.policy_server, robot, token_file=cfg.token_file, timeout_s=cfg.policy_timeout_s
+        )
+        return remote, cfg.variant or remote.variant, cfg.blink_mode or remote.blink_mode, robot
     if not isinstance(spec, str):
         return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask", None
     if spec in (EXPERT, DO_NOTHING):
@@ -99,7 +113,10 @@ def resolve_policy(
     return engine, cfg.variant or loaded.cfg.name, blink, loaded.robot
 
 
-def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
+def evaluate(spec: str | ChunkPolicy | None, cfg: EvalConfig) -> dict[str, Any]:
+    """``spec`` is None exactly when ``cfg.policy_server`` names the policy."""
+    if (spec is None) != bool(cfg.policy_server):
+        raise ValueError(f"give a policy or a policy server, not both or neither (got {spec!r}, {cfg.policy_server!r})")
     from panoptes.sim.backend import default_gl
     from panoptes.sim.tasks import get_task
 
@@ -144,12 +161,14 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
         if view is not None:
             view.close()
         env.close()
+        if cfg.policy_server:
+            policy.close()
     scores = np.array([e.score for e in episodes])
     result = {
         "task": cfg.task,
         "scenario": cfg.scenario,
         "variant": variant,
-        "policy": spec if isinstance(spec, str) else type(spec).__name__,
+        "policy": _policy_label(spec, cfg),
         "blink_mode": blink,
         "score_mean": float(scores.mean()),
         "score_std": float(scores.std()),
@@ -163,6 +182,12 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     if cfg.mlflow_uri:
         log_to_mlflow(result, cfg.mlflow_uri, cfg.experiment, out)
     return result
+
+
+def _policy_label(spec: str | ChunkPolicy | None, cfg: EvalConfig) -> str:
+    if cfg.policy_server:
+        return f"policy-server {cfg.policy_server}"
+    return spec if isinstance(spec, str) else type(spec).__name__
 
 
 def print_progress(k: int, n: int, ep: EpisodeResult, done: list[EpisodeResult], what: str) -> None:

@@ -33,6 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("runtime",),
     ("viz",),
     ("training",),
+    ("serve",),  # the policy server (training: checkpoints) and its client, which sim.evaluate uses
     ("sim",),
     ("interop", "report", "bench", "stages", "matrix", "ablations", "demo", "cli"),
 )
