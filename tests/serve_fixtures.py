@@ -2,12 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import queue
-import subprocess
-import sys
-import threading
-from contextlib import contextmanager
 from pathlib import Path
 
 NECK = ["head_front", "head_back", "head_left", "head_right"]  # the `neck` variant's cameras
@@ -37,29 +31,8 @@ def tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, cfg=cfg, robot=robot, policy=policy, stats=stats)
 
 
-@contextmanager
-def serve_process(checkpoint: Path, token_file: Path, *extra: str, timeout_s: float = 180.0):
-    """``panoptes serve`` on a free loopback port: yields (process, address, its stderr lines so far)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "panoptes.cli.main", "serve", "--checkpoint", str(checkpoint), "--port", "0",
-         "--token-file", str(token_file), "--threads", "1", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    lines: queue.Queue[str] = queue.Queue()
-    errors: list[str] = []
-    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
-    threading.Thread(target=lambda: errors.extend(proc.stderr), daemon=True).start()
-    try:
-        try:
-            first = lines.get(timeout=timeout_s)
-        except queue.Empty:
-            raise AssertionError(f"panoptes serve printed no address in {timeout_s} s: {''.join(errors)}") from None
-        yield proc, json.loads(first)["address"], errors
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+def serve_process(checkpoint: Path, token_file: Path, *extra: str):
+    """``panoptes serve`` on a free loopback port (one torch thread): (process, address, stderr lines)."""
+    from panoptes.serve.server import server_process
+
+    return server_process(checkpoint, token_file, "--threads", "1", *extra)

@@ -31,6 +31,12 @@ BENCHES = {
     "sim": ("panoptes.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
     "fk": ("panoptes.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
     "precision": ("panoptes.bench.precision", "bf16 against fp32 actions of the inference engine", PAPER, 3),
+    "serve": (
+        "panoptes.bench.serve",
+        "a chunk through `panoptes serve` on the loopback against local; JPEG encoding and request bytes",
+        CPU,
+        20,
+    ),
     "contention": (
         "panoptes.bench.contention",
         "training, cache build, chunk and collection with a core busy, against without, same command",

@@ -121,11 +121,14 @@ def read_observation(message: Any, expected: Expected, *, steps: Sequence[int]) 
     h, w = message.height, message.width
     if not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE):
         raise ObservationRefused(f"frame size {h}x{w}: height and width must be in 1..{MAX_SIDE}")
-    for what, got, want in (("jpeg", len(message.jpeg), S * N), ("camera_valid", len(message.camera_valid), S * N),
-                            ("joints", len(message.joints), S * J)):  # fmt: skip
+    counts = (  # (the message's field, values it holds, values expected, per step of what)
+        ("jpeg", len(message.jpeg), S * N, f"{N} cameras"),
+        ("camera_valid", len(message.camera_valid), S * N, f"{N} cameras"),  # not a key: a field of the message
+        ("joints", len(message.joints), S * J, f"{J} joints"),  # not a key: a field of the message
+    )
+    for what, got, want, per_step in counts:
         if got != want:
-            raise ObservationRefused(f"{what} has {got} values, expected {want} ({S} steps x "
-                                     f"{N if what != 'joints' else J} {'cameras' if what != 'joints' else 'joints'})")  # fmt: skip
+            raise ObservationRefused(f"{what} has {got} values, expected {want} ({S} steps x {per_step})")
     joints = np.asarray(message.joints, dtype=np.float32).reshape(1, S, J)
     if not np.isfinite(joints).all():
         raise ObservationRefused("joints hold NaN or infinite values")

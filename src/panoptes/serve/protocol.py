@@ -47,8 +47,9 @@ MESSAGES: dict[str, list[tuple[str, str, bool, str]]] = {
         ("height", "uint32", False, "every frame's size"),
         ("width", "uint32", False, ""),
         ("jpeg", "bytes", True, "steps x cameras JPEG frames, step-major, RGB"),
+        # not a key: the wire's field names (they match panoptes.keys' on purpose, but are the .proto's)
         ("camera_valid", "bool", True, "steps x cameras"),
-        ("joints", "float", True, "steps x n_joints, model radians"),
+        ("joints", "float", True, "steps x n_joints, model radians"),  # not a key: as above
     ],
     "ChunkRequest": [
         ("request_id", "uint64", False, ""),

@@ -11,10 +11,16 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import json
 import logging
+import queue
+import subprocess
+import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent import futures
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -226,3 +232,36 @@ def warm_up(engine: Any, side: int = 64) -> None:
     with torch.inference_mode():
         engine.predict_action(obs)
     engine.reset()
+
+
+@contextmanager
+def server_process(
+    checkpoint: str | Path, token_file: str | Path, *extra: str, start_timeout_s: float = 180.0
+) -> Iterator[tuple[subprocess.Popen, str, list[str]]]:
+    """``panoptes serve`` in a child process on a free loopback port, for benchmarks and tests: yields
+    (the process, its HOST:PORT, its stderr lines so far); SIGTERM at the end (SIGKILL if it lingers)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "panoptes.cli.main", "serve", "--checkpoint", str(checkpoint), "--port", "0",
+         "--token-file", str(token_file), *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines: queue.Queue[str] = queue.Queue()
+    errors: list[str] = []
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    threading.Thread(target=lambda: errors.extend(proc.stderr), daemon=True).start()
+    try:
+        try:
+            first = lines.get(timeout=start_timeout_s)
+        except queue.Empty:
+            raise RuntimeError(
+                f"panoptes serve printed no address in {start_timeout_s:g} s: {''.join(errors)}"
+            ) from None
+        yield proc, json.loads(first)["address"], errors
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
