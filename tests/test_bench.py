@@ -121,3 +121,14 @@ def test_bench_precision_reports_the_bf16_action_difference(capsys):
     assert variants(records, "action_diff_vs_fp32_rad") == {"auto", "bf16", "bf16-unprepared"}
     bf16 = next(r for r in records if r["variant"] == "bf16")
     assert 0 <= bf16["extra"]["max_rad"] < 1.0 and bf16["config"]["engine"]["encoder_precision"] == "bf16"
+
+
+def test_bench_serve_compares_local_with_the_server_and_sizes_a_request(capsys):
+    records = figures(capsys, "serve", "--repeats", "2", "--paper-experiment", EXPERIMENT, "--frames", "noise")
+    assert variants(records, "chunk_s") == {"local", "server"}
+    server = next(r for r in records if r.get("variant") == "server")
+    assert server["extra"]["request_bytes"] > 0 and 0 < server["extra"]["server_inference_s"] <= server["median"]
+    assert variants(records, "jpeg_encode_s") == {"request", "new-step", "frame"}
+    size = next(r for r in records if r["figure"] == "request_bytes")
+    assert size["config"]["cameras"] == 21 and size["config"]["T_o"] == 2 and size["config"]["frame_hw"] == [224, 224]
+    assert 0 < size["ratio"]["vs_raw_pixels"] < 1

@@ -238,3 +238,18 @@ def test_a_server_killed_mid_episode_leaves_the_follower_held_where_it_is(checkp
         held = np.clip(env.read_joints().position, robot.joint_limits[:, 0], robot.joint_limits[:, 1])
         np.testing.assert_allclose(tap.sent[-1], held, atol=1e-9)  # the last target: where the follower was
         assert runner.stats.ticks < 5.0 * env.config.control_hz  # it stopped, not ran on
+
+
+def test_the_commands_refuse_a_missing_token_and_a_missing_or_double_policy(capsys, monkeypatch, tmp_path):
+    from panoptes.cli.main import main
+
+    monkeypatch.delenv(protocol.TOKEN_ENV, raising=False)
+    assert main(["serve", "--checkpoint", str(tmp_path / "any.ckpt")]) == 2
+    assert f"no token: give --token-file FILE or set {protocol.TOKEN_ENV}" in capsys.readouterr().err
+    assert main(["serve", "--checkpoint", "x.ckpt", "--token-file", str(tmp_path / "none")]) == 2
+    assert f"token file {tmp_path / 'none'} does not exist" in capsys.readouterr().err
+    for argv in ([], ["--checkpoint", "x.ckpt", "--policy-server", "127.0.0.1:1"]):
+        assert main(["sim", "eval", *argv]) == 2
+        assert "give --checkpoint CKPT or --policy-server HOST:PORT (one of them)" in capsys.readouterr().err
+    assert main(["sim", "eval", "--policy-server", "nowhere", "--episodes", "1"]) == 2
+    assert "policy server 'nowhere': give HOST:PORT" in capsys.readouterr().err

@@ -94,7 +94,6 @@ def chunk_figures(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def request_figures(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from panoptes import serve  # noqa: F401  (the extra's check happens on first use below)
     from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS
     from panoptes.observations import get_variant
     from panoptes.robot.registry import get_robot
@@ -128,8 +127,9 @@ def request_figures(args: argparse.Namespace) -> list[dict[str, Any]]:
         fill_observation(M["ChunkRequest"]().observation, obs(k + 1), cameras, encoder)  # one new step
         steady.append(time.perf_counter() - start)
         start = time.perf_counter()
-        encode_jpeg(steps[k, 0], args.jpeg_quality)
-        per_frame.append(time.perf_counter() - start)
+        for image in steps[k]:  # every camera's frame of one step, alone (no protobuf, no reuse check)
+            encode_jpeg(image, args.jpeg_quality)
+        per_frame.append((time.perf_counter() - start) / len(cameras))
     raw = T_o * len(cameras) * side * side * 3
     config = {"experiment": cfg.name, "cameras": len(cameras), "T_o": T_o, "frame_hw": [side, side],
               "frames": args.frames, "jpeg_quality": args.jpeg_quality}  # fmt: skip
@@ -159,7 +159,10 @@ def _frames(kind: str, robot, cameras: list[str], side: int, n: int) -> np.ndarr
     with SimRobot(get_task("sweep"), SimConfig(width=side, height=side, cameras=tuple(cameras)), robot) as env:
         env.reset(0)
         t = float(env.data.time)
-        for k in range(n):
+        lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+        phase = np.linspace(0.0, np.pi, robot.n_joints)
+        for k in range(n):  # the arm sways, so every step's frames are new (as they are in a rollout)
+            env.command_joints(np.clip(0.4 * np.sin(0.5 * k + phase), lo, hi))
             env.clock.sleep_until(t + k / env.config.obs_hz)
             out.append(np.stack([f.image for f in env.latest_frames()]))
     return np.stack(out)

@@ -31,6 +31,12 @@ class PolicyServerError(PolicyUnavailable):
     """The policy server gave no usable answer; the message names it."""
 
 
+def check_address(address: str) -> None:
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"policy server {address!r}: give HOST:PORT, e.g. 127.0.0.1:{protocol.DEFAULT_PORT}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class ClientConfig:
     address: str  # HOST:PORT
@@ -43,9 +49,7 @@ class ClientConfig:
     limit_margin_rad: float = 0.05
 
     def __post_init__(self) -> None:
-        host, sep, port = self.address.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ConfigError(f"policy server {self.address!r}: give HOST:PORT, e.g. 127.0.0.1:{protocol.DEFAULT_PORT}")
+        check_address(self.address)
         if not self.token:
             raise ConfigError(
                 f"no token for policy server {self.address}: give its token file or set {protocol.TOKEN_ENV}"
@@ -110,6 +114,7 @@ class RemotePolicy:
     ) -> RemotePolicy:
         from panoptes.serve.server import read_token
 
+        check_address(address)  # before the token: the first thing wrong is said first
         return cls(ClientConfig(address=address, token=read_token(token_file, dict(os.environ)), **options), robot)
 
     def close(self) -> None:
