@@ -253,3 +253,10 @@ def test_the_commands_refuse_a_missing_token_and_a_missing_or_double_policy(caps
         assert "give --checkpoint CKPT or --policy-server HOST:PORT (one of them)" in capsys.readouterr().err
     assert main(["sim", "eval", "--policy-server", "nowhere", "--episodes", "1"]) == 2
     assert "policy server 'nowhere': give HOST:PORT" in capsys.readouterr().err
+
+
+def test_only_loopback_addresses_count_as_local():
+    from panoptes.serve.server import is_loopback
+
+    assert all(is_loopback(h) for h in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost"))
+    assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "192.168.1.20", "gpu-machine"))

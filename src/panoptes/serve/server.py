@@ -25,8 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from panoptes.errors import ConfigError, MissingFileError
 from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS
 from panoptes.serve import protocol
@@ -173,7 +171,7 @@ class PolicyServer:
         start = time.perf_counter()
         with torch.inference_mode():
             actions = self.engine.predict_action({k: torch.from_numpy(v) for k, v in obs.items()})
-        actions = np.asarray(actions.float().cpu().numpy() if hasattr(actions, "cpu") else actions, np.float32)[0]
+        actions = actions[0].float().cpu().numpy()  # (T_p, J)
         end = time.perf_counter()
         self.served += 1
         return protocol.messages()["ChunkReply"](
