@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 
@@ -56,6 +57,8 @@ def _serve(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint, host=args.host, port=args.port, device=args.device, precision=args.precision
     )
     token = read_token(args.token_file, dict(os.environ))  # before the (slow) load: a missing token fails at once
+    # the server's own lines (refused requests) with the time they happened: it runs for hours
+    logging.basicConfig(format="%(asctime)s %(name)s: %(message)s", level=logging.WARNING)
     threads.from_args(args, "policy server")
     engine, spec = load_served_policy(config)
     server = PolicyServer(engine, spec, token, config)

@@ -176,7 +176,7 @@ class RemotePolicy:
             return (f"{where} is not reachable ({details or 'unavailable'}): holding the follower where it is; "
                     f"is `panoptes serve` running there?")  # fmt: skip
         if code is grpc.StatusCode.UNAUTHENTICATED:
-            return f"{where} refused the token ({details}): give the server's token file or {protocol.TOKEN_ENV}"
+            return f"{where} refused the token: give the server's token (--token-file, or ${protocol.TOKEN_ENV})"
         if code is grpc.StatusCode.INVALID_ARGUMENT:
             return f"{where} refused the observation: {details}"
         return f"{where} failed the {method} call ({code.name}: {details})"
