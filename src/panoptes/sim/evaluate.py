@@ -5,9 +5,10 @@ the FrameSource/JointSource/JointSink, camera faults wrap its frames (runtime/fa
 observation assembler and chunk runner (runtime/) drive the policy. The result goes to a JSON file,
 to MLflow, and each episode gets a contact sheet of top-down frames (PNG) a person can look at.
 
-The policy is a checkpoint path, an object with the ChunkPolicy protocol, or one of the reference
+The policy is a checkpoint path, an object with the ChunkPolicy protocol, one of the reference
 rows: ``expert`` (the scripted expert with privileged state, the upper bound) and ``do-nothing``
-(holds its pose, the lower bound).
+(holds its pose, the lower bound), or, with ``EvalConfig.policy_server``, a policy server
+(``panoptes serve``) reached through ``panoptes.serve.client.RemotePolicy``.
 """
 
 from __future__ import annotations
@@ -67,10 +68,15 @@ class EvalConfig:
     max_frame_age_s: float = 1.0
     blink_mode: str | None = None  # default: the checkpoint's; "mask" for reference rows
     tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags, e.g. the training seed
+    policy_server: str | None = None  # HOST:PORT of `panoptes serve`, in place of a checkpoint
+    token_file: str | None = None  # the server's token (default: $PANOPTES_SERVE_TOKEN)
+    policy_timeout_s: float = 3.0  # a chunk not answered by then: the episode holds and stops
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.policy_timeout_s <= 0:
+            raise ValueError(f"policy_timeout_s must be > 0, got {self.policy_timeout_s}")
         get_scenario(self.scenario)  # raises with the known names
 
 
@@ -90,6 +96,14 @@ def resolve_policy(
     spec: str | ChunkPolicy, cfg: EvalConfig
 ) -> tuple[ChunkPolicy | str, str, str, RobotDescription | None]:
     """-> (policy or reference name, variant label, blink mode, the robot a checkpoint was trained for)."""
+    if cfg.policy_server:
+        from panoptes.serve.client import RemotePolicy
+
+        robot = get_robot(cfg.robot)  # its joint limits check every action the server sends
+        remote = RemotePolicy.connect(
+            cfg.policy_server, robot, token_file=cfg.token_file, timeout_s=cfg.policy_timeout_s
+        )
+        return remote, cfg.variant or remote.variant, cfg.blink_mode or remote.blink_mode, robot
     if not isinstance(spec, str):
         return spec, cfg.variant or type(spec).__name__, cfg.blink_mode or "mask", None
     if spec in (EXPERT, DO_NOTHING):
@@ -105,7 +119,10 @@ def resolve_policy(
     return engine, cfg.variant or loaded.cfg.name, blink, loaded.robot
 
 
-def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
+def evaluate(spec: str | ChunkPolicy | None, cfg: EvalConfig) -> dict[str, Any]:
+    """``spec`` is None exactly when ``cfg.policy_server`` names the policy."""
+    if (spec is None) != bool(cfg.policy_server):
+        raise ValueError(f"give a policy or a policy server, not both or neither (got {spec!r}, {cfg.policy_server!r})")
     from panoptes.sim.backend import default_gl
 
     default_gl()  # before the policy's kinematics import mujoco
@@ -119,23 +136,25 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
     cameras = () if policy == EXPERT else tuple(policy.camera_names)
     out = result_dir(cfg, variant)
     out.mkdir(parents=True, exist_ok=True)
-    with lock_result_dir(out):  # before the ledger is read or MLflow is told anything
-        ledger = Ledger(out, spec, cfg)
-        episodes = ledger.read()
+    with lock_result_dir(out):  # before partial.json is read or MLflow is told anything
+        partial = PartialRollouts(out, spec, cfg)
+        episodes = partial.read()
         if episodes and cfg.progress:
             print(f"[{cfg.task}/{cfg.scenario}/{variant}] {len(episodes)}/{cfg.episodes} rollouts already in "
-                  f"{ledger.path}: continuing at seed {cfg.seed + len(episodes)}", file=sys.stderr, flush=True)  # fmt: skip
+                  f"{partial.path}: continuing at seed {cfg.seed + len(episodes)}", file=sys.stderr, flush=True)  # fmt: skip
         env = scenario_robot(cfg.task, scenario, robot, cameras, cfg.width, cfg.height, cfg.task_overrides)
         try:
-            _rollouts(env, policy, cfg, blink, scenario, out, episodes, ledger, f"{cfg.task}/{cfg.scenario}/{variant}")
+            _rollouts(env, policy, cfg, blink, scenario, out, episodes, partial, f"{cfg.task}/{cfg.scenario}/{variant}")
         finally:
             env.close()
+            if cfg.policy_server:
+                policy.close()
         scores = np.array([e.score for e in episodes])
         result = {
             "task": cfg.task,
             "scenario": cfg.scenario,
             "variant": variant,
-            "policy": spec if isinstance(spec, str) else type(spec).__name__,
+            "policy": _policy_label(spec, cfg),
             "blink_mode": blink,
             "score_mean": float(scores.mean()),
             "score_std": float(scores.std()),
@@ -144,9 +163,9 @@ def evaluate(spec: str | ChunkPolicy, cfg: EvalConfig) -> dict[str, Any]:
             "config": asdict(cfg),
         }
         path = out / "result.json"
-        with signals.held():  # the result replaces the ledger in one step
+        with signals.held():  # the result replaces partial.json in one step
             atomic_write_text(path, json.dumps(result, indent=1))
-            ledger.path.unlink(missing_ok=True)
+            partial.path.unlink(missing_ok=True)
         result["json"] = str(path)
         if cfg.mlflow_uri:
             log_to_mlflow(result, cfg.mlflow_uri, cfg.experiment, out)
@@ -164,9 +183,9 @@ def lock_result_dir(out: Path) -> FolderLock:
     )
 
 
-def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes: list, ledger, what: str) -> None:
-    """Run the rollouts ``episodes`` (those the ledger kept) does not hold yet, committing each to the
-    ledger as it finishes. A signal keeps the finished ones; the rollout it cut short leaves no file."""
+def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes: list, partial, what: str) -> None:
+    """Run the rollouts ``episodes`` (those partial.json kept) does not hold yet, committing each to
+    partial.json as it finishes. A signal keeps the finished ones; the rollout it cut short leaves no file."""
     view = _top_down_view(env, cfg)
     files: tuple[Path | None, Path | None] = (None, None)
     try:
@@ -179,9 +198,9 @@ def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes
                 ep = _expert_episode(env, seed, cfg, sheet, (video, view))
             else:
                 ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet, (video, view))
-            with signals.held():  # the rollout counts once its ledger entry is on disk
+            with signals.held():  # the rollout counts once partial.json holds it
                 episodes.append(ep)
-                ledger.write(episodes)
+                partial.write(episodes)
                 files = (None, None)
             if cfg.progress:
                 print_progress(k, cfg.episodes, ep, episodes, what)
@@ -190,7 +209,7 @@ def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes
             if f is not None:
                 f.unlink(missing_ok=True)
         if episodes:
-            e.kept.append(f"{len(episodes)} finished rollout(s) in {ledger.path}")
+            e.kept.append(f"{len(episodes)} finished rollout(s) in {partial.path}")
         e.resume = f"the same command: it keeps those and runs the other {cfg.episodes - len(episodes)}"
         raise
     finally:
@@ -198,11 +217,11 @@ def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes
             view.close()
 
 
-class Ledger:
+class PartialRollouts:
     """``partial.json``: the finished rollouts of an evaluation not yet complete, rewritten atomically
     after each one. An evaluation with the same policy and the same settings (``EvalConfig``; for a
     checkpoint file also its size and time) continues from it; ``result.json`` replaces it at the end.
-    A ledger of other settings is left out, and replaced by this evaluation's own."""
+    Rollouts of other settings are left out, and replaced by this evaluation's own."""
 
     def __init__(self, out: Path, spec, cfg: EvalConfig) -> None:
         self.path = out / "partial.json"
@@ -268,6 +287,12 @@ def episode_observer(
         frames, env, cameras, T_o, env.clock, blink_mode=blink, max_frame_age_s=max_frame_age_s
     )
     return frames, assembler
+
+
+def _policy_label(spec: str | ChunkPolicy | None, cfg: EvalConfig) -> str:
+    if cfg.policy_server:
+        return f"policy-server {cfg.policy_server}"
+    return spec if isinstance(spec, str) else type(spec).__name__
 
 
 def print_progress(k: int, n: int, ep: EpisodeResult, done: list[EpisodeResult], what: str) -> None:
