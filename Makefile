@@ -33,11 +33,7 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt hardware_drivers/setup.cfg
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIPC) --upgrade pip
 	$(PIPC) torch==2.14.1 torchvision==0.29.1
-<<<<<<< HEAD
-	$(PIPC) -e '.[sim,dev,interop,viz,matrix,gym]'
-=======
-	$(PIPC) -e '.[sim,dev,interop,viz,matrix,serve]'
->>>>>>> serve
+	$(PIPC) -e '.[sim,dev,interop,viz,matrix,gym,serve]'
 	$(PIPC) -e hardware_drivers
 	touch $@
 
