@@ -131,7 +131,7 @@ def power_check(seed_sd: float, episode_sd: float, scene_sd: float, *, trials: i
     v = mde + rng.normal(0, seed_sd, (trials, 3, 1)) + rng.normal(0, episode_sd, (trials, 3, 10))
     v = v + rng.normal(0, scene_sd, (trials, 1, 10))
     low, high = difference_estimate(v, b).bounds(0.95, (-np.inf, np.inf))
-    return {"seed": seed_sd, "episode": episode_sd, "scene": scene_sd, "seeds": 3, "episodes": 10,
+    return {"seed": seed_sd, "episode": episode_sd, "scene": scene_sd, "seeds": 3, "episodes": 10,  # not a key: a row of the coverage printout
             "detectable_80": round(mde, 4), "rejects": float(np.mean((low > 0) | (high < 0))), "trials": trials,
             "seeds_for": {str(g): spread.seeds_needed(g, 10) for g in (0.05, 0.10, 0.20, 0.555, 0.833)}}  # fmt: skip
 
