@@ -89,3 +89,19 @@ def test_a_real_tiny_whole_body_policy_runs_closed_loop(tmp_path):
                       sheets=False, variant="tiny-wb")  # fmt: skip
     result = evaluate(policy, ecfg)
     assert result["episodes"][0]["stats"]["chunks"] == 2
+
+
+def test_video_episodes_extremes_keeps_only_the_best_and_the_worst_video(tmp_path):
+    """The others' frames are dropped undrawn; a video that stops being an extreme is removed."""
+    from panoptes.sim.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(task="sweep-easy", episodes=4, width=32, height=32, task_overrides={"episode_seconds": 7.0},
+                     out_dir=str(tmp_path), sheets=False, progress=False, video_episodes="extremes")  # fmt: skip
+    result = evaluate("expert", cfg)
+    scores = [e["score"] for e in result["episodes"]]
+    assert len(set(scores)) > 1, scores  # the seeds must differ for the test to mean anything
+    keep = {scores.index(max(scores)), scores.index(min(scores))}
+    with_video = {k for k, e in enumerate(result["episodes"]) if e["video"]}
+    assert with_video == keep, (scores, with_video)
+    on_disk = sorted(p.name for p in tmp_path.rglob("*.mp4"))
+    assert on_disk == sorted(Path(result["episodes"][k]["video"]).name for k in keep)

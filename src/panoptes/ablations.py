@@ -211,7 +211,7 @@ def run_cell(spec: CellSpec) -> dict[str, Any]:
                          width=spec.size, height=spec.size, task_overrides=dict(spec.task_overrides),
                          out_dir=str(Path(spec.out) / "eval" / sub), mlflow_uri=spec.mlflow_uri,
                          experiment="panoptes-eval", variant=spec.variant, tags=tags,
-                         precision=spec.eval_precision)  # fmt: skip
+                         precision=spec.eval_precision, video_episodes="extremes")  # fmt: skip
         t = time.perf_counter()
         r = evaluate_or_reuse(policy, cfg)
         record["evals"].append(

@@ -55,6 +55,9 @@ def register(subparsers) -> None:
         help="the inference engine's precision (auto: bf16 only where the CPU has AMX, or on CUDA)",
     )  # fmt: skip
     e.add_argument("--no-sheets", action="store_true", help="no contact-sheet images")
+    e.add_argument("--video-episodes", default="all", choices=["all", "extremes"],
+                   help="which episodes keep their video: all, or only the best and the worst (the others' "
+                        "frames are dropped undrawn)")  # fmt: skip
     threads.add_argument(e)
     e.set_defaults(func=_eval)
 
@@ -110,7 +113,7 @@ def _eval(args: argparse.Namespace) -> int:
         task=args.task, scenario=args.scenario, episodes=args.episodes, seed=args.seed, width=args.size,
         height=args.size, task_overrides=parse_sets(args.set), out_dir=args.out, mlflow_uri=args.mlflow_uri,
         experiment=args.experiment, variant=args.variant, T_a=args.T_a, asynchronous=args.asynchronous,
-        sheets=not args.no_sheets, precision=args.precision, policy_server=args.policy_server,
+        sheets=not args.no_sheets, video_episodes=args.video_episodes, precision=args.precision, policy_server=args.policy_server,
         token_file=args.token_file, policy_timeout_s=args.policy_timeout,
     )  # fmt: skip
     threads.from_args(args, "evaluation")

@@ -67,12 +67,19 @@ def top_down_view(env: SimRobot, tile: int = TILE, scale: float = 0.5) -> TopDow
 
 class SimEpisodeVideo:
     def __init__(
-        self, env: SimRobot, path: str | Path, view: TopDownView | None = None, *, title: str = "", tile: int = TILE
+        self,
+        env: SimRobot,
+        path: str | Path,
+        view: TopDownView | None = None,
+        *,
+        title: str = "",
+        tile: int = TILE,
+        hold: bool = False,
     ) -> None:
         self.env = env
         self.title = title
         self.video = EpisodeVideo(
-            path, env.robot, fps=env.config.obs_hz, duration_s=env.task.episode_seconds, tile=tile
+            path, env.robot, fps=env.config.obs_hz, duration_s=env.task.episode_seconds, tile=tile, hold=hold
         )
         self.view = view
         self._last_time: float | None = None

@@ -40,6 +40,7 @@ EXPERT = "expert"
 DO_NOTHING = "do-nothing"
 SHEET_CAMERA = "top_down"
 COMPLETE = 1.0  # a policy's episode stops once the task's score reaches this
+VIDEO_EPISODES = ("all", "extremes")
 log = logging.getLogger(__name__)
 
 
@@ -58,6 +59,9 @@ class EvalConfig:
     sheet_every_s: float = 1.0
     sheet_size: int = 160
     videos: bool = True  # an H.264 mosaic video per episode (viz/), logged with the run
+    # which episodes keep their video: "all", or "extremes": only the best and the worst so far (the
+    # others' frames are dropped undrawn: the drawing and encoding is most of a video's cost)
+    video_episodes: str = "all"
     progress: bool = True  # one line per episode on stderr, with the running score
     mlflow_uri: str | None = None
     experiment: str = "panoptes-eval"
@@ -75,6 +79,8 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.video_episodes not in VIDEO_EPISODES:
+            raise ValueError(f"video_episodes must be one of {list(VIDEO_EPISODES)}, got {self.video_episodes!r}")
         if self.policy_timeout_s <= 0:
             raise ValueError(f"policy_timeout_s must be > 0, got {self.policy_timeout_s}")
         get_scenario(self.scenario)  # raises with the known names
@@ -194,10 +200,13 @@ def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes
             sheet = out / f"episode{k:03d}_seed{seed}.png" if cfg.sheets else None
             video = out / f"episode{k:03d}_seed{seed}.mp4" if cfg.videos else None
             files = (sheet, video)
+            held: list = [] if video is not None and cfg.video_episodes == "extremes" else None
             if policy == EXPERT:
-                ep = _expert_episode(env, seed, cfg, sheet, (video, view))
+                ep = _expert_episode(env, seed, cfg, sheet, (video, view, held))
             else:
-                ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet, (video, view))
+                ep = _policy_episode(env, policy, seed, cfg, blink, scenario, sheet, (video, view, held))
+            if held:
+                _keep_extreme_videos(held[0], ep, episodes)
             with signals.held():  # the rollout counts once partial.json holds it
                 episodes.append(ep)
                 partial.write(episodes)
@@ -215,6 +224,23 @@ def _rollouts(env, policy, cfg: EvalConfig, blink, scenario, out: Path, episodes
     finally:
         if view is not None:
             view.close()
+
+
+def _keep_extreme_videos(video, ep: EpisodeResult, before: list[EpisodeResult]) -> None:
+    """``video_episodes="extremes"``: the new episode's held video is drawn only when it is the best or
+    the worst so far (the first of equal scores); the video it displaces is removed."""
+    scores = [e.score for e in before] + [ep.score]
+    keep = {int(np.argmax(scores)), int(np.argmin(scores))}
+    if len(before) in keep:
+        video.video.release()
+        ep.video, ep.video_s = str(video.close()), video.seconds
+    else:
+        video.video.drop()
+        video.close()
+    for k, e in enumerate(before):
+        if k not in keep and e.video is not None:
+            Path(e.video).unlink(missing_ok=True)
+            e.video = None
 
 
 class PartialRollouts:
@@ -311,16 +337,21 @@ def _top_down_view(env: SimRobot, cfg: EvalConfig):
 
 
 def _open_video(env: SimRobot, target):
-    path, view = target if target is not None else (None, None)
+    path, view, held = target if target is not None else (None, None, None)
     if path is None:
         return None
     from panoptes.sim.episode_video import SimEpisodeVideo
 
-    return SimEpisodeVideo(env, path, view, title=f"{env.task.name} seed {env.seed}")
+    video = SimEpisodeVideo(env, path, view, title=f"{env.task.name} seed {env.seed}", hold=held is not None)
+    if held is not None:
+        held.append(video)  # the caller draws or drops it once the episode's score is known
+    return video
 
 
 def _close_video(video) -> tuple[str | None, float]:
-    return (None, 0.0) if video is None else (str(video.close()), video.seconds)
+    if video is None or video.video.held:
+        return None, 0.0
+    return str(video.close()), video.seconds
 
 
 def _policy_episode(

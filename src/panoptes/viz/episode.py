@@ -35,8 +35,12 @@ class EpisodeVideo:
         tile: int = 64,
         panel: int | None = None,
         background: bool = True,
+        hold: bool = False,
     ) -> None:
         self.path = Path(path)
+        # hold: keep the frames, draw nothing until release() (the caller decides later whether this
+        # episode gets a video at all: drop() then writes no file)
+        self._held: list[MosaicFrame] | None = [] if hold else None
         self.renderer = MosaicRenderer(robot, tile=tile, panel=panel, duration_s=duration_s)
         self.writer = VideoWriter(self.path, fps)
         self.seconds = 0.0
@@ -55,10 +59,26 @@ class EpisodeVideo:
 
     def add(self, frame: MosaicFrame) -> None:
         self._raise()
-        if self._queue is None:
+        if self._held is not None:
+            self._held.append(frame)
+        elif self._queue is None:
             self._draw(frame)
         else:
             self._queue.put(frame)
+
+    @property
+    def held(self) -> bool:
+        return self._held is not None
+
+    def release(self) -> None:
+        """Draw and encode the held frames (then behave as an ordinary video)."""
+        frames, self._held = self._held or [], None
+        for frame in frames:
+            self.add(frame)
+
+    def drop(self) -> None:
+        """Forget the held frames: ``close()`` then writes no file."""
+        self._held = []
 
     def _draw(self, frame: MosaicFrame) -> None:
         start = time.perf_counter()
