@@ -24,7 +24,7 @@ PACKAGE = "panoptes"
 
 # Bottom first. A room not listed here is reported as unplaced (add it where it belongs).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("__version__", "errors", "signals", "threads", "progress", "processes", "cpu", "interfaces", "keys"),
+    ("__version__", "errors", "signals", "threads", "progress", "processes", "cpu", "interfaces", "keys", "locks"),
     ("registry", "catalogue", "config", "tools"),
     ("robot", "observations"),
     ("data",),
