@@ -182,7 +182,15 @@ def git_state(where: Path) -> dict[str, Any]:
 
 
 def command_line() -> str:
-    return " ".join([Path(sys.executable).name, *sys.argv]) if sys.argv else "?"
+    """The command as typed: ``python -m panoptes.ablations ...`` (``-m`` puts the file in argv[0])."""
+    if not sys.argv:
+        return "?"
+    first = Path(sys.argv[0])
+    here = Path(__file__).resolve().parents[1]  # the panoptes package
+    if first.suffix == ".py" and first.resolve().is_relative_to(here):
+        module = ".".join(("panoptes", *first.resolve().relative_to(here).with_suffix("").parts))
+        return " ".join(["python", "-m", module, *sys.argv[1:]])
+    return " ".join(["python", *sys.argv])
 
 
 def now() -> str:
