@@ -201,7 +201,7 @@ class PanoptesEnv(gymnasium.Env):
         if self.render_mode is None:
             gymnasium.logger.warn("render() needs render_mode='rgb_array' when the environment is made")
             return None
-        from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer, masked_from_images
+        from panoptes.viz.mosaic import MosaicFrame, MosaicRenderer
 
         if self._assembler is None or not self._assembler.history:
             raise ConfigError("nothing to render yet: call reset() first")
@@ -210,7 +210,7 @@ class PanoptesEnv(gymnasium.Env):
         step = self._assembler.history[-1]
         frame = MosaicFrame(
             time=step.time, cameras=self.camera_names, images=step.images,
-            masked=masked_from_images(step.images, step.camera_valid), joints=step.joints, target=self._last,
+            masked=step.masked, joints=step.joints, target=self._last,
             top_down=self._top_down(), score=self._score, title=f"{self.config.task} seed {self.eval_seed}",
         )  # fmt: skip
         return self._mosaic.render(frame)
