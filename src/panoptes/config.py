@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from typing import Any
 
 import yaml
 
-from panoptes.errors import ConfigError, MissingFileError
+from panoptes.errors import ConfigError, MissingFileError, on_path
 
 
 class BlinkMode(StrEnum):
@@ -124,6 +125,11 @@ class PolicyConfig:
             raise ConfigError(f"policy.T_a must be in [1, T_p={self.T_p}], got {self.T_a}")
         if self.T_o < 1:
             raise ConfigError(f"policy.T_o must be >= 1, got {self.T_o}")
+        for k in ("n_layers", "d_model", "n_heads", "d_ff"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"policy.{k} must be >= 1, got {getattr(self, k)}")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"policy.dropout must be in [0, 1), got {self.dropout}")
         if self.d_model % self.n_heads:
             raise ConfigError(f"policy.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if not 0 < self.image_dim < self.d_model:
@@ -144,6 +150,8 @@ class DiffusionConfig:
         self.scheduler = _enum(SchedulerKind, self.scheduler, "diffusion.scheduler")
         self.beta_schedule = _enum(BetaSchedule, self.beta_schedule, "diffusion.beta_schedule")
         self.prediction_type = _enum(PredictionType, self.prediction_type, "diffusion.prediction_type")
+        if not self.input_perturbation >= 0:
+            raise ConfigError(f"diffusion.input_perturbation must be >= 0, got {self.input_perturbation}")
         if not 1 <= self.inference_steps <= self.train_steps:
             raise ConfigError(
                 f"diffusion.inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
@@ -172,6 +180,14 @@ class OptimConfig:
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)
         self.schedule = _enum(LRSchedule, self.schedule, "optim.schedule")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"optim.lr must be a positive number, got {self.lr}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ConfigError(f"optim.betas must be two numbers in [0, 1), got {list(self.betas)}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ConfigError(f"optim.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"optim.warmup_steps must be >= 0, got {self.warmup_steps}")
 
 
 @dataclass(kw_only=True)
@@ -179,6 +195,10 @@ class EMAConfig:
     enabled: bool = True
     power: float = 0.75
     max_decay: float = 0.9999
+
+    def __post_init__(self) -> None:
+        if not self.power > 0 or not 0 < self.max_decay < 1:
+            raise ConfigError(f"ema.power must be > 0 and ema.max_decay in (0, 1), got {self.power}, {self.max_decay}")
 
 
 @dataclass(kw_only=True)
@@ -261,7 +281,7 @@ class ClosedLoopConfig:
 
     def __post_init__(self) -> None:
         if self.every_n_epochs < 1 or self.episodes < 1 or not self.scenarios:
-            raise ValueError(
+            raise ConfigError(
                 f"closed_loop needs every_n_epochs >= 1, episodes >= 1 and at least one scenario, got "
                 f"every_n_epochs={self.every_n_epochs}, episodes={self.episodes}, scenarios={self.scenarios}"
             )
@@ -382,7 +402,9 @@ def read_yaml_file(path: Path, what: str) -> Any:
     """``yaml.safe_load`` of a file; a syntax error names the file and line, and a file with no
     content (empty, or comments only) is refused: it would silently mean "all the defaults"."""
     try:
-        data = yaml.safe_load(path.read_text())
+        with on_path(path, f"read the {what}", hint="give a YAML file, e.g. experiments/sweep/whole_body.yaml"):
+            text = path.read_text()
+        data = yaml.safe_load(text)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)

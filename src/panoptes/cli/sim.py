@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     c.add_argument("--workers", type=int, default=1, help="processes simulating episodes (one per core)")
     c.add_argument("--action-noise", type=float, default=0.0, metavar="RAD",
                    help="perturb the executed targets (DART); the recorded action stays the expert's")  # fmt: skip
+    c.add_argument("--episode-timeout", type=float, default=None, metavar="S",
+                   help="with --workers: longest wait for one episode (default: 300 s + 30 x its length)")  # fmt: skip
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     threads.add_argument(c)
     c.set_defaults(func=_collect)
@@ -78,7 +80,7 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(
         task=args.task, episodes=args.episodes, out=args.out, seed=args.seed, width=args.size, height=args.size,
         task_overrides=parse_sets(args.set), min_score=args.min_score, progress=not args.no_progress,
-        workers=args.workers, action_noise=args.action_noise,
+        workers=args.workers, action_noise=args.action_noise, episode_timeout_s=args.episode_timeout,
     )  # fmt: skip
     threads.from_args(args, "collection")
     s = collect(cfg)

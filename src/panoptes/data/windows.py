@@ -23,7 +23,9 @@ every rank's batch count, and logs a warning.
 
 from __future__ import annotations
 
+import base64
 import logging
+import pickle
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from itertools import islice
@@ -36,6 +38,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from panoptes.data.corruption import CorruptionCounts
 from panoptes.data.plan import Segment, SlotPlan, WindowSpec, batches_per_rank, check_plan, owned_steps, plan_slot
 from panoptes.data.reader import EpisodeSource, iter_step_chunks
+from panoptes.errors import UserError
 from panoptes.keys import ACTION, CAMERA_VALID, EPISODE, IMAGES, JOINTS, LOADER_STATS, Batch, T
 
 log = logging.getLogger(__name__)
@@ -139,8 +142,9 @@ class PlannedWindows(IterableDataset):
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
-        worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
-        return self.iter_slot(self.plan(worker, num_workers))
+        if info is None:
+            return self.iter_slot(self.plan(0, 1))
+        return _in_worker(self.iter_slot(self.plan(info.id, info.num_workers)))
 
     def slot_windows(self, plan: SlotPlan, rng: np.random.Generator, stats: LoaderStats) -> Iterator[Window]:
         raise NotImplementedError
@@ -398,7 +402,7 @@ class WindowLoader(DataLoader):
     def _batches(self, it: Iterator[dict[str, Any]], epoch: int, skip: int = 0) -> Iterator[Batch]:
         per_slot: dict[Any, dict[str, Any]] = {}
         try:
-            for i, batch in enumerate(it):
+            for i, batch in enumerate(_from_workers(it)):
                 s = batch.pop(LOADER_STATS, None)
                 if s is not None:
                     per_slot[tuple(s.pop("slot"))] = s
@@ -420,3 +424,64 @@ class WindowLoader(DataLoader):
                     self.stats.repeated_windows,
                     self.stats.examples[:3],
                 )
+
+
+# ---- errors raised inside a loader worker ----------------------------------------------------------------
+# torch re-raises a worker's exception in the parent as ``type(e)(text)`` (``text``: the worker's whole
+# formatted traceback), or as a RuntimeError when that constructor does not fit. A ``UserError`` (a
+# corrupt sample, say) must reach the person as itself, in one or two lines: the worker sends it
+# pickled inside the text of a ``WorkerUserError`` and the parent raises the original again.
+
+_RELAY = "panoptes-user-error:"
+SHM_HINT = (
+    "set data.num_workers=0, or give the machine a larger /dev/shm (docker run --shm-size=8g, or "
+    "mount -o remount,size=8G /dev/shm)"
+)
+
+
+class WorkerUserError(RuntimeError):
+    """A loader worker's ``UserError`` on its way to the parent (``_from_workers`` unwraps it)."""
+
+
+def _in_worker(batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    try:
+        yield from batches
+    except UserError as e:
+        payload = base64.b64encode(pickle.dumps(e)).decode("ascii")
+        raise WorkerUserError(f"{_RELAY}{payload}:{_RELAY}") from None
+
+
+def _from_workers(batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    """``batches`` with a worker's ``UserError`` raised as itself, and a worker that ran out of shared
+    memory reported as something the user can fix."""
+    try:
+        yield from batches
+    except WorkerUserError as e:
+        text = str(e)
+        start = text.find(_RELAY)
+        end = text.find(":" + _RELAY, start + len(_RELAY))
+        if start < 0 or end < 0:
+            raise
+        raise pickle.loads(base64.b64decode(text[start + len(_RELAY) : end])) from None
+    except RuntimeError as e:
+        if not is_shm_exhausted(e):
+            raise
+        raise UserError(f"the data loader's workers ran out of shared memory (/dev/shm{_shm_free()})",
+                        hint=SHM_HINT) from None  # fmt: skip
+
+
+def is_shm_exhausted(error: BaseException) -> bool:
+    text = str(error)
+    return ("shared memory" in text and ("out of" in text or "limit" in text)) or (
+        "No space left on device" in text and ("/torch_" in text or "shm" in text)
+    )
+
+
+def _shm_free() -> str:
+    import shutil
+
+    try:
+        usage = shutil.disk_usage("/dev/shm")
+    except OSError:
+        return ""
+    return f": {usage.free / 2**20:.0f} MiB free of {usage.total / 2**20:.0f} MiB"

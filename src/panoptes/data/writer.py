@@ -35,7 +35,7 @@ import numpy as np
 
 from panoptes import signals
 from panoptes.data.schema import META_FIELD, SCHEMA_VERSION, StepRecord, image_field, sample_key
-from panoptes.errors import BusyError, DataError, MissingFileError
+from panoptes.errors import BusyError, DataError, MissingFileError, PathError, on_path
 from panoptes.keys import (
     ACTION,
     CAM_TIMESTAMP,
@@ -51,7 +51,27 @@ from panoptes.keys import (
 from panoptes.robot.description import RobotDescription
 
 MANIFEST = "manifest.json"
+# header keys that say what the data is; a folder is only ever added to with the same ones
+DEFINING_KEYS = ("description_id", "cameras", "obs_hz", "control_hz", "task", "source", "image_size")
 log = logging.getLogger(__name__)
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it (``/proc/self/status``; else set and put back)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def share_as_umask_says(fd: int) -> None:
+    """``mkstemp`` makes files 0600; a finished file gets the mode an ordinary ``open`` would give it."""
+    os.fchmod(fd, 0o666 & ~current_umask())
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -63,6 +83,7 @@ def atomic_write_text(path: Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+            share_as_umask_says(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -111,7 +132,9 @@ class EpisodeRecorder:
         self.final = writer.root / f"{episode_id}.tar"
         if self.final.exists():
             raise FileExistsError(f"episode {episode_id!r} already exists at {self.final}; choose a new id")
-        fd, tmp = tempfile.mkstemp(dir=writer.root, prefix=f".{episode_id}.pid{os.getpid()}.", suffix=".tar.tmp")
+        with on_path(writer.root, f"start episode {episode_id} in"):
+            fd, tmp = tempfile.mkstemp(dir=writer.root, prefix=f".{episode_id}.pid{os.getpid()}.", suffix=".tar.tmp")
+        share_as_umask_says(fd)
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
         self._tar = wds.TarWriter(self._file)
@@ -131,6 +154,15 @@ class EpisodeRecorder:
         names = [f.camera for f in step.frames]
         if names != list(w.cameras):
             raise ValueError(f"step frames must be the writer's cameras in order {list(w.cameras)}, got {names}")
+        size = list(step.frames[0].image.shape[:2]) if step.frames else None
+        if w.header["image_size"] is None:
+            w.header["image_size"] = size
+        if any(list(f.image.shape[:2]) != w.header["image_size"] for f in step.frames):
+            raise DataError(
+                f"{w.root} holds {w.header['image_size']} (H, W) images; this step's are "
+                f"{[list(f.image.shape[:2]) for f in step.frames][:3]}",
+                hint="write images of one size per folder: choose a new folder for another size",
+            )
         if step.joints.shape != (w.n_joints,):
             raise ValueError(f"joints must have shape ({w.n_joints},), got {step.joints.shape}")
         sample: dict[str, Any] = {"__key__": sample_key(step.episode_id, step.index)}
@@ -146,7 +178,8 @@ class EpisodeRecorder:
             CAM_VALID: [bool(f.valid) for f in step.frames],
         }
         sample[META_FIELD] = json.dumps(meta).encode()
-        self._tar.write(sample)
+        with on_path(w.root, f"write episode {self.episode_id} to"):
+            self._tar.write(sample)
         self._joints.append(np.asarray(step.joints, dtype=np.float64))
         self._actions.append(np.asarray(step.action, dtype=np.float64))
 
@@ -157,7 +190,12 @@ class EpisodeRecorder:
         if not self._joints:
             self.discard()
             return None
-        self._tar.close()  # closes the file too
+        try:
+            with on_path(self.writer.root, f"write episode {self.episode_id} to"):
+                self._tar.close()  # closes the file too
+        except BaseException:
+            self.discard()
+            raise
         self.closed = True
         j, a = np.stack(self._joints), np.stack(self._actions)
         entry = EpisodeEntry(
@@ -175,8 +213,12 @@ class EpisodeRecorder:
         # Sidecar, shard and manifest go to disk as one step: a signal waits until all three are
         # written. After a SIGKILL (or power loss) in between, the next open adopts the episode from
         # its sidecar and shard (the ground truth) and says so.
-        with signals.held():
-            atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
+        with signals.held(), on_path(self.writer.root, f"commit episode {self.episode_id} to"):
+            try:
+                atomic_write_text(self.writer.root / f"{self.episode_id}.json", json.dumps(sidecar))
+            except BaseException:
+                self._tmp.unlink(missing_ok=True)
+                raise
             os.replace(self._tmp, self.final)  # the episode exists from here
             self.writer._committed(entry)
         return entry
@@ -187,6 +229,8 @@ class EpisodeRecorder:
         self.closed = True
         try:
             self._tar.close()
+        except OSError:  # a full disk cannot take the tar's last blocks: the file goes anyway
+            pass
         finally:
             self._tmp.unlink(missing_ok=True)
 
@@ -219,11 +263,15 @@ class ShardWriter:
         control_hz: float = 30.0,
         source: str = "unknown",
         task: str | None = None,
+        image_size: tuple[int, int] | None = None,
         jpeg_quality: int = 90,
         val_every: int = 10,
     ) -> None:
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        if self.root.exists() and not self.root.is_dir():
+            raise PathError(f"{self.root} is a file, not a dataset folder", hint="choose another output folder (--out)")
+        with on_path(self.root, "create the dataset folder"):
+            self.root.mkdir(parents=True, exist_ok=True)
         self.robot = robot
         self.cameras = list(cameras) if cameras is not None else robot.camera_names
         for c in self.cameras:
@@ -243,16 +291,19 @@ class ShardWriter:
             "control_hz": float(control_hz),
             "source": source,
             "task": task,
+            "image_size": list(image_size) if image_size is not None else None,  # (H, W); else the first frame's
             "val_every": val_every,
         }
-        self._lock = FolderLock.acquire(self.root)  # before touching anything in the folder
+        with on_path(self.root, "open the dataset folder"):
+            self._lock = FolderLock.acquire(self.root)  # before touching anything in the folder
         weakref.finalize(self, self._lock.release)
-        for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode, not of a live writer
-            if not _written_by_live_process(stale):
-                stale.unlink(missing_ok=True)
-        self.unreadable: list[str] = []  # shards kept on disk but out of the manifest (see _recover)
-        self.entries: list[EpisodeEntry] = self._recover()
-        self._write_manifest()
+        with on_path(self.root, "write to the dataset folder"):
+            for stale in self.root.glob(".*.tmp"):  # leftovers of an interrupted episode, not of a live writer
+                if not _written_by_live_process(stale):
+                    stale.unlink(missing_ok=True)
+            self.unreadable: list[str] = []  # shards kept on disk but out of the manifest (see _recover)
+            self.entries: list[EpisodeEntry] = self._recover()
+            self._write_manifest()
 
     def close(self) -> None:
         """Release the folder (also done when the writer is garbage-collected or the process dies)."""
@@ -290,12 +341,8 @@ class ShardWriter:
         old = None
         if path.exists():
             old = _read_old_manifest(path)
-            for key in ("description_id", "cameras"):
-                if old is not None and old.get(key) != self.header[key]:
-                    raise DataError(
-                        f"{path} was written with {key}={old.get(key)!r}, not {self.header[key]!r}; "
-                        "write to a new folder or use the same robot and cameras"
-                    )
+            if old is not None:
+                self._check_same_data(path, old)
             known = {e["id"]: e for e in (old or {}).get("episodes", []) if isinstance(e, dict) and "id" in e}
         # Sidecars are the ground truth: an episode exists when its shard and sidecar both do.
         for sidecar in sorted(self.root.glob("*.json")):
@@ -321,6 +368,21 @@ class ShardWriter:
             log.warning("%s had no sidecar %s.json: rebuilt it from the shard", shard, shard.stem)
             entries[entry.id] = entry
         return sorted(entries.values(), key=lambda e: e.id)
+
+    def _check_same_data(self, path: Path, old: dict[str, Any]) -> None:
+        """Every setting that defines the data must match what the folder holds: a rerun with another
+        rate, task, image size, source, robot or cameras must not relabel the episodes there."""
+        old = {**old, "image_size": _render_size(old)}
+        if self.header["image_size"] is None:  # not said: the folder's (checked again on every frame)
+            self.header["image_size"] = old["image_size"]
+        differ = [k for k in DEFINING_KEYS if k in old and old[k] is not None and old[k] != self.header[k]]
+        if differ:
+            theirs = ", ".join(f"{k}={old[k]!r}" for k in differ)
+            ours = ", ".join(f"{k}={self.header[k]!r}" for k in differ)
+            raise DataError(
+                f"{self.root} holds data written with {theirs}; this writer would add {ours}",
+                hint=f"write to a new folder, or use the settings the folder was written with ({path.name})",
+            )
 
     def _rebuild_sidecar(self, shard: Path, known: dict[str, Any] | None, position: int) -> EpisodeEntry:
         joints, actions = read_shard_trajectory(shard, self.n_joints)
@@ -410,6 +472,18 @@ def _written_by_live_process(tmp: Path) -> bool:
                 return True
             return True
     return False  # an older writer's name: the folder lock says nobody writes now
+
+
+def _render_size(manifest: dict[str, Any]) -> list[int] | None:
+    """(H, W) of the folder's images from its header, or from the first episode's ``render`` note
+    ([width, height], what ``sim collect`` records), or None."""
+    if manifest.get("image_size") is not None:
+        return list(manifest["image_size"])
+    for e in manifest.get("episodes", []):
+        render = e.get("info", {}).get("render") if isinstance(e, dict) else None
+        if isinstance(render, list) and len(render) == 2:
+            return [int(render[1]), int(render[0])]
+    return None
 
 
 def _read_old_manifest(path: Path) -> dict[str, Any] | None:

@@ -26,7 +26,7 @@ from torch import nn
 
 from panoptes.catalogue import encoders
 from panoptes.config import EncoderConfig
-from panoptes.errors import ConfigError, MissingFileError
+from panoptes.errors import ConfigError, MissingFileError, torch_file_problem
 
 RANDOM_WEIGHTS = "random"
 
@@ -230,7 +230,10 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, not a torch file, pickled code: torch's own errors omit the path
-        raise ConfigError(f"weights file {path} cannot be read as a state dict ({type(e).__name__}: {e})") from None
+        raise ConfigError(
+            f"weights file {path} is not a loadable weights file ({torch_file_problem(path, e)})",
+            hint="give a .safetensors or a torch file of tensors (a state dict), or encoder.weights=random",
+        ) from None
     for key in ("state_dict", "model"):  # common wrappers around the weights
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
@@ -239,16 +242,31 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     return state
 
 
+def state_misfit(module: nn.Module, state: dict[str, Any]) -> str | None:
+    """Why ``state`` does not load into ``module`` exactly: the first layer whose shape differs (with
+    both shapes), else the missing and unexpected keys; None when it fits."""
+    own = module.state_dict()
+    wrong = [(k, v.shape, own[k].shape) for k, v in state.items() if k in own and getattr(v, "shape", None) is not None
+             and tuple(v.shape) != tuple(own[k].shape)]  # fmt: skip
+    if wrong:
+        k, theirs, ours = wrong[0]
+        more = f" (and {len(wrong) - 1} more layer(s))" if len(wrong) > 1 else ""
+        return f"layer {k} is {list(theirs)} there and {list(ours)} in this model{more}"
+    missing, unexpected = [k for k in own if k not in state], [k for k in state if k not in own]
+    if missing or unexpected:
+        return f"{len(missing)} layer(s) missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
+    return None
+
+
 def load_strict(module: nn.Module, state: dict[str, torch.Tensor], source: Path) -> None:
-    """``load_state_dict(strict=True)`` with an error that names the file and the first odd keys."""
-    result = module.load_state_dict(state, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        raise RuntimeError(
-            f"weights in {source} do not match {type(module).__name__}: "
-            f"{len(result.missing_keys)} missing (e.g. {result.missing_keys[:4]}), "
-            f"{len(result.unexpected_keys)} unexpected (e.g. {result.unexpected_keys[:4]}). "
-            "Is it the right checkpoint for this encoder?"
+    """``load_state_dict(strict=True)`` with an error that names the file and the first odd layer."""
+    why = state_misfit(module, state)
+    if why:
+        raise ConfigError(
+            f"weights in {source} do not fit {type(module).__name__}: {why}",
+            hint="is it the right weights file for this encoder?",
         )
+    module.load_state_dict(state, strict=True)
 
 
 def timm_vit(arch: str, weights: Path | None, *, img_size: int) -> nn.Module:

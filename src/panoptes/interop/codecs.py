@@ -8,9 +8,11 @@ from __future__ import annotations
 
 from types import ModuleType
 
+from panoptes.errors import UserError
 
-class MissingExtraError(ImportError):
-    pass
+
+class MissingExtraError(UserError, ImportError):
+    """An optional package a command needs is not installed; the message says which extra to install."""
 
 
 def import_imagecodecs(needed_for: str) -> ModuleType:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from panoptes.data.writer import MANIFEST, read_manifest
-from panoptes.errors import MissingFileError
+from panoptes.errors import DataError, MissingFileError
 
 
 def dataset_kind(root: str | os.PathLike) -> str:
@@ -20,9 +20,11 @@ def dataset_kind(root: str | os.PathLike) -> str:
         return "lerobot"
     if not root.exists():
         raise MissingFileError(f"{root} does not exist")
-    raise ValueError(
-        f"{root} is neither a panoptes dataset (no {MANIFEST}) nor a LeRobotDataset v3 (no meta/info.json); "
-        "import outside data first: panoptes data import --help"
+    if not root.is_dir():
+        raise DataError(f"{root} is a file; give a dataset folder")
+    raise DataError(
+        f"{root} is neither a panoptes dataset (no {MANIFEST}) nor a LeRobotDataset v3 (no meta/info.json)",
+        hint="import outside data first (panoptes data import --help), or give the folder `panoptes sim collect` wrote",
     )
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from panoptes.data.schema import StepRecord
 from panoptes.data.validate import DatasetReport
 from panoptes.data.writer import ShardWriter
+from panoptes.errors import DataError, MissingFileError
 from panoptes.interfaces import Frame
 from panoptes.robot.description import RobotDescription
 
@@ -38,8 +39,8 @@ DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 
-class LeRobotFormatError(ValueError):
-    pass
+class LeRobotFormatError(DataError):
+    """A LeRobotDataset folder that cannot be read or written as asked; the message names the file."""
 
 
 def feature_stats(x: np.ndarray, image: bool = False) -> dict[str, Any]:
@@ -84,6 +85,10 @@ def _image_stats(x: np.ndarray) -> dict[str, Any]:
 
 def read_info(root: Path) -> dict[str, Any]:
     path = root / "meta" / "info.json"
+    if not Path(root).is_dir():
+        raise MissingFileError(
+            f"{root} does not exist or is not a folder; give the root of a LeRobotDataset v3 (it holds meta/info.json)"
+        )
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as e:

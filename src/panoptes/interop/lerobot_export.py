@@ -21,6 +21,7 @@ import torch
 
 from panoptes.data.reader import episode_sources, iter_step_chunks
 from panoptes.data.writer import read_manifest
+from panoptes.errors import DataError, PathError
 from panoptes.interop.lerobot import (
     CAMERA_POSE,
     CAMERA_VALID,
@@ -63,11 +64,11 @@ def export_lerobot(
 
     root, out = Path(root), Path(out)
     if out.exists():
-        raise FileExistsError(f"{out} exists; LeRobotDataset roots must be new folders (choose another --out)")
+        raise PathError(f"{out} exists; LeRobotDataset roots must be new folders", hint="choose another --out")
     manifest = read_manifest(root)
     fps = float(manifest.get("obs_hz") or 0)
     if fps <= 0 or abs(fps - round(fps)) > 1e-9:
-        raise ValueError(f"{root}: obs_hz {fps} is not a positive whole number; LeRobotDataset needs an integer fps")
+        raise DataError(f"{root}: obs_hz {fps} is not a positive whole number; LeRobotDataset needs an integer fps")
     fps_i = int(round(fps))
     robot = get_robot(manifest["robot"])
     cameras, joint_names = list(manifest["cameras"]), list(manifest["joint_names"])
@@ -137,7 +138,7 @@ def export_lerobot(
         for w in writers.values():
             w.close()
     if not episodes:
-        raise ValueError(f"{root} has no episodes to export")
+        raise DataError(f"{root} has no episodes to export")
 
     features = {
         STATE: {"dtype": "float32", "shape": [len(joint_names)], "names": joint_names},

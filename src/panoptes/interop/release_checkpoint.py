@@ -31,11 +31,11 @@ from typing import Any
 import torch
 
 from panoptes.config import ExperimentConfig
-from panoptes.errors import MissingFileError
+from panoptes.errors import MissingFileError, UserError
 from panoptes.robot.description import RobotDescription
 
 
-class ReleaseCheckpointError(ValueError):
+class ReleaseCheckpointError(UserError, ValueError):
     pass
 
 

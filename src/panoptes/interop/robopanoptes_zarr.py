@@ -33,6 +33,7 @@ import torch
 
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
+from panoptes.errors import ConfigError
 from panoptes.interfaces import Frame
 from panoptes.interop.zarr_zip import ZarrFormatError, ZarrZip
 from panoptes.policy.release import RELEASE_CAMERAS
@@ -52,10 +53,6 @@ def interleaved_to_column_major(ori: np.ndarray) -> np.ndarray:
     return ori[..., [0, 2, 4, 1, 3, 5]]
 
 
-class EpisodeRefused(ValueError):
-    pass
-
-
 @dataclass(kw_only=True)
 class ImportSettings:
     obs_hz: float = 10.0  # the rate the shards are written at
@@ -68,11 +65,11 @@ class ImportSettings:
 
     def __post_init__(self) -> None:
         if not 0 < self.obs_hz <= self.source_hz:
-            raise ValueError(
+            raise ConfigError(
                 f"obs_hz must be in (0, source_hz={self.source_hz}]: the importer only drops steps, got {self.obs_hz}"
             )
         if self.max_position_error <= 0 or self.max_rotation_error_deg <= 0:
-            raise ValueError("the pose thresholds must be positive")
+            raise ConfigError("the pose thresholds (--max-position-error, --max-rotation-error) must be positive")
 
 
 @dataclass(kw_only=True)

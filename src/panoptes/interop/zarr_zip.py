@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from panoptes.errors import MissingFileError
+from panoptes.errors import DataError, MissingFileError
 from panoptes.interop.codecs import MissingExtraError, import_imagecodecs
 
 _CODECS = ("blosc", "zstd", "imagecodecs_jpegxl")
 
 
-class ZarrFormatError(ValueError):
+class ZarrFormatError(DataError):
     """An array is missing, malformed or does not decode; the message names the file and the array."""
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from panoptes import signals, threads
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
+from panoptes.errors import ConfigError, UserError
 from panoptes.robot.registry import get_robot
 from panoptes.sim.env import SimConfig, SimRobot
 from panoptes.sim.experts import make_expert
@@ -46,16 +47,27 @@ class CollectConfig:
     workers: int = 1  # processes simulating episodes; the main process writes them in seed order
     action_noise: float = 0.0  # rad: std of the perturbation of the executed target (DART); 0: none
     noise_tau_s: float = 0.4  # correlation time of that perturbation
+    episode_timeout_s: float | None = None  # workers: longest wait for one episode; None: from its length
+    worker_start_s: float = 180.0  # added to the wait for the first episode: the workers start (spawn, GL)
+
+    def episode_deadline(self, episode_seconds: float) -> float:
+        """Seconds to wait for a worker's next episode: generous (a loaded machine simulates slower than
+        real time, and a worker's first episode includes its start), but not forever."""
+        if self.episode_timeout_s is not None:
+            return self.episode_timeout_s
+        return 300.0 + 30.0 * episode_seconds
 
     def __post_init__(self) -> None:
         if self.action_noise < 0 or self.noise_tau_s <= 0:
-            raise ValueError(
+            raise ConfigError(
                 f"action_noise must be >= 0 and noise_tau_s > 0, got {self.action_noise}, {self.noise_tau_s}"
             )
         if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.episode_timeout_s is not None and not self.episode_timeout_s > 0:
+            raise ConfigError(f"--episode-timeout must be > 0 seconds, got {self.episode_timeout_s}")
 
 
 @dataclass
@@ -145,6 +157,7 @@ def collect(cfg: CollectConfig) -> CollectSummary:
         control_hz=env.config.control_hz,
         source="sim",
         task=cfg.task,
+        image_size=(cfg.height, cfg.width),
         jpeg_quality=cfg.jpeg_quality,
     )
     summary = CollectSummary()
@@ -154,7 +167,11 @@ def collect(cfg: CollectConfig) -> CollectSummary:
     try:
         if cfg.workers > 1:
             env.close()
-            pool, results = _worker_results(cfg)
+            pool = EpisodeWorkers(cfg)
+            first = set(range(cfg.seed, cfg.seed + cfg.workers))  # each worker's first: it starts too
+            wait = cfg.episode_deadline(task.episode_seconds)
+            results = pool.results([cfg.seed + k for k in range(cfg.episodes)],
+                                   lambda s: wait + (cfg.worker_start_s if s in first else 0.0), summary, cfg.out)  # fmt: skip
         for k in range(cfg.episodes):
             seed = cfg.seed + k
             recorder = writer.episode()
@@ -188,13 +205,16 @@ def collect(cfg: CollectConfig) -> CollectSummary:
     except KeyboardInterrupt as e:
         summary.interrupted = True
         summary.signum = getattr(e, "signum", signal.SIGINT)
+    except UserError as e:  # a full disk, a stalled worker: say what is kept
+        kept = f"the {summary.committed} episode(s) committed before are kept in {cfg.out}"
+        e.hint = f"{e.hint}; {kept}" if e.hint else kept
+        raise
     finally:
         summary.seconds = time.perf_counter() - start
         if bar is not None:
             bar.close()
         if pool is not None:
-            pool.terminate()
-            pool.join()
+            pool.stop()
         env.close()
     return summary
 
@@ -205,13 +225,109 @@ _WORKER_ENV: SimRobot | None = None
 _WORKER_NOISE: tuple[float, float] = (0.0, 0.4)
 
 
-def _worker_results(cfg: CollectConfig):
-    import multiprocessing as mp
+class StalledWorker(UserError, TimeoutError):
+    """A collection worker did not deliver its episode within the deadline."""
 
-    # "spawn": a forked child must not inherit the parent's GL state.
-    pool = mp.get_context("spawn").Pool(cfg.workers, initializer=_worker_init, initargs=(cfg,))
-    seeds = [cfg.seed + k for k in range(cfg.episodes)]
-    return pool, pool.imap(_worker_episode, seeds)  # in seed order, so datasets do not depend on timing
+
+class EpisodeWorkers:
+    """Worker processes simulating episodes, one seed at a time each, over a pipe of their own.
+
+    Not ``multiprocessing.Pool``: its workers share one task queue behind a lock that an idle worker
+    holds while it waits, so a worker stopped (SIGSTOP) or killed there deadlocks ``Pool.terminate``
+    and the interpreter's exit. Here nothing is shared: a worker that stops answering is named after
+    the episode's deadline and SIGKILLed with the others, and the command ends."""
+
+    def __init__(self, cfg: CollectConfig) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # a forked child must not inherit the parent's GL state
+        self.procs, self.conns = [], []
+        for _ in range(cfg.workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(cfg, child), daemon=True)
+            proc.start()
+            child.close()
+            self.procs.append(proc)
+            self.conns.append(parent)
+
+    def results(self, seeds: list[int], deadline_s, summary: CollectSummary, out: str):
+        """``(seed, score, records)`` in seed order (so datasets do not depend on timing);
+        ``deadline_s(seed)`` is the longest time one episode may take from when its worker got it."""
+        from multiprocessing.connection import wait
+
+        todo, done = list(seeds), {}
+        holding: dict[int, tuple[int, float]] = {}  # worker -> (seed, when it was sent)
+        for seed in seeds:
+            for w in range(len(self.conns)):
+                if w not in holding and todo:
+                    holding[w] = (todo[0], time.monotonic())
+                    self.conns[w].send(todo.pop(0))
+            while seed not in done:
+                w, (held, since) = next((w, h) for w, h in holding.items() if h[0] == seed)
+                left = since + deadline_s(seed) - time.monotonic()
+                ready = wait([self.conns[v] for v in holding], timeout=max(left, 0.0))
+                if not ready and left <= 0:
+                    raise self._stalled(w, seed, deadline_s(seed), summary, out)
+                for conn in ready:
+                    v = self.conns.index(conn)
+                    try:
+                        kind, value = conn.recv()
+                    except EOFError:
+                        raise RuntimeError(f"collection worker pid {self.procs[v].pid} died "
+                                           f"(exit code {self.procs[v].exitcode})") from None  # fmt: skip
+                    if kind == "error":
+                        raise value
+                    done[value[0]] = value
+                    del holding[v]
+                    if todo:
+                        holding[v] = (todo[0], time.monotonic())
+                        conn.send(todo.pop(0))
+            yield done.pop(seed)
+
+    def _stalled(self, w: int, seed: int, deadline: float, summary: CollectSummary, out: str) -> StalledWorker:
+        pid = self.procs[w].pid
+        return StalledWorker(
+            f"episode seed {seed} did not arrive within {deadline:.0f} s: worker pid {pid} is "
+            f"{_process_state(pid)}; {summary.committed} episode(s) were committed to {out}",
+            hint=f"if it was stopped, collect the rest with --seed {seed} (--episode-timeout sets the wait)",
+        )
+
+    def stop(self) -> None:
+        """SIGKILL every worker (a stopped one ignores SIGTERM; its episode in flight is discarded
+        anyway) and reap it, so none is left for the interpreter's exit to wait on."""
+        for proc in self.procs:
+            if proc.is_alive():
+                proc.kill()
+        for proc in self.procs:
+            proc.join(timeout=10)
+        for conn in self.conns:
+            conn.close()
+
+
+def _process_state(pid: int) -> str:
+    """``stopped`` (SIGSTOP, a debugger), ``running``, ``sleeping``... from ``/proc/<pid>/stat``."""
+    try:
+        code = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "gone"
+    names = {"T": "stopped", "t": "stopped", "R": "running", "S": "sleeping", "D": "waiting on I/O", "Z": "dead"}
+    return names.get(code, code)
+
+
+def _worker_main(cfg: CollectConfig, conn) -> None:
+    _worker_init(cfg)
+    while True:
+        try:
+            seed = conn.recv()
+        except EOFError:  # the parent is gone
+            return
+        try:
+            conn.send(("ok", _worker_episode(seed)))
+        except Exception as e:  # the parent raises it (a plain RuntimeError if it does not pickle)
+            try:
+                conn.send(("error", e))
+            except Exception:
+                conn.send(("error", RuntimeError(f"collection worker, seed {seed}: {type(e).__name__}: {e}")))
 
 
 def _worker_init(cfg: CollectConfig) -> None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from panoptes.errors import ConfigError
 from panoptes.interfaces import Frame, JointState
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
@@ -34,7 +35,7 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
-            raise ValueError(f"render size must be at least 8x8, got {self.width}x{self.height}")
+            raise ConfigError(f"render size must be at least 8x8, got {self.width}x{self.height} (--size)")
         ratio = self.control_hz / self.obs_hz
         if abs(ratio - round(ratio)) > 1e-9:
             raise ValueError(f"control_hz ({self.control_hz}) must be a multiple of obs_hz ({self.obs_hz})")

@@ -28,7 +28,7 @@ import torch
 
 from panoptes.config import ExperimentConfig, experiment_from_dict
 from panoptes.data.statistics import NormalizerStats
-from panoptes.errors import MissingFileError, UserError
+from panoptes.errors import MissingFileError, UserError, torch_file_problem
 from panoptes.robot.description import RobotDescription
 from panoptes.robot.registry import get_robot
 
@@ -69,24 +69,30 @@ def read_checkpoint(path: str | Path) -> dict:
         raise MissingFileError(f"checkpoint {path} does not exist (train one with `panoptes train`)")
     if path.is_dir():
         raise not_a_checkpoint(path, "a folder; checkpoints are the .ckpt files in its checkpoints/ folder")
-    size = path.stat().st_size
-    if size == 0:
-        raise not_a_checkpoint(path, "the file is empty")
     with open(path, "rb") as f:
         head = f.read(4)
-    if head != ZIP_MAGIC:
-        kind = "a text file" if all(32 <= b < 127 or b in (9, 10, 13) for b in head) else "not a torch zip archive"
-        raise not_a_checkpoint(path, f"{kind}, {size} bytes")
+    if head != ZIP_MAGIC:  # empty, text, another format: not worth unpickling
+        raise not_a_checkpoint(path, torch_file_problem(path, None))
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated archive, or pickled objects that weights_only refuses
-        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if "central directory" in why or "failed finding" in why or isinstance(e, (EOFError, OSError)):
-            why = f"truncated or damaged, {size} bytes"
-        raise not_a_checkpoint(path, why[:200]) from None
+        raise not_a_checkpoint(path, torch_file_problem(path, e)) from None
     if not isinstance(ckpt, dict) or CHECKPOINT_KEY not in ckpt:
         raise not_a_checkpoint(path, f"a torch file without the '{CHECKPOINT_KEY}' entry")
     return ckpt
+
+
+def check_fits(module: torch.nn.Module, state: dict, path: str | Path) -> None:
+    """Refuse weights whose layers do not fit ``module``, naming the layer and both shapes."""
+    from panoptes.encoders.base import state_misfit
+
+    why = state_misfit(module, state)
+    if why:
+        raise CheckpointError(
+            f"the weights in {path} do not fit the model its settings build: {why}",
+            hint="load it with the model settings it was trained with (policy.*, encoder.*, observation.*), "
+            "or train a new run",
+        )
 
 
 def load_policy(
@@ -127,6 +133,7 @@ def load_policy(
     state = {k.removeprefix("policy."): v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
     if identity is not None:  # the frozen encoder comes from its file, checked above
         state |= {k: v for k, v in policy.state_dict().items() if k.startswith("encoder.")}
+    check_fits(policy, state, path)
     policy.load_state_dict(state, strict=True)
     policy.to(map_location).eval()
     return LoadedPolicy(policy=policy, cfg=cfg, robot=robot, path=Path(path))

@@ -14,6 +14,7 @@ import yaml
 
 from panoptes import threads
 from panoptes.config import ExperimentConfig
+from panoptes.errors import on_path
 from panoptes.robot.registry import get_robot
 
 
@@ -46,7 +47,8 @@ def make_run_dir(cfg: ExperimentConfig) -> Path:
     while run_dir.exists():
         run_dir = Path(cfg.output_dir) / cfg.name / f"{stamp}-seed{cfg.train.seed}-{n}"
         n += 1
-    run_dir.mkdir(parents=True)
+    with on_path(cfg.output_dir, "create the run folder in (output_dir)"):
+        run_dir.mkdir(parents=True)
     return run_dir
 
 
@@ -129,7 +131,7 @@ def train(
     """Train ``cfg``; ``resume`` (a run folder) continues that run from its newest checkpoint, into the
     same folder and MLflow run (see ``training/resume.py``)."""
     import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+    from lightning.pytorch.callbacks import TQDMProgressBar
 
     from panoptes import signals
     from panoptes.data.datamodule import DemoDataModule
@@ -143,12 +145,13 @@ def train(
     threads.configure(why="training")  # the free cores, unless --threads / OMP_NUM_THREADS chose
     pl.seed_everything(cfg.train.seed, workers=True, verbose=False)
     robot = get_robot(cfg.robot)
-    resume_from = resuming.checkpoints(resuming.check_run_dir(Path(resume)))[0] if resume else None
+    resume_from = resuming.resume_point(resuming.check_run_dir(Path(resume))) if resume else None
     if resume:
         os.environ[RUN_DIR_ENV] = str(Path(resume).resolve())
     run_dir, owner = resolve_run_dir(cfg)
     if owner:
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        with on_path(run_dir, "write config.yaml in"):
+            (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
     system = PolicySystem(cfg, robot)
     datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
@@ -161,7 +164,9 @@ def train(
         tracking.sweep_stale_runs(client, cfg.tracking.experiment)
         run_id = resuming.run_record(run_dir).get("mlflow_run_id") if resume else None
         logger = mlflow_logger(cfg, run_dir, {**(tags or {}), **tracking.owner_tags()}, run_id=run_id)
-    ckpt_cb = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1)
+    ckpt_cb = resuming.WholeModelCheckpoint(
+        dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1
+    )
     safe_cb = resuming.SafePointCheckpoint(run_dir / "checkpoints", cfg.train.checkpoint_every_n_steps)
     cbs: list = [ckpt_cb, safe_cb, *(callbacks or []), *panoptes_callbacks(cfg, run_dir)]
     if cfg.ema.enabled:
@@ -217,7 +222,7 @@ def train(
     if (
         not checkpoint.exists()
     ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
-        trainer.save_checkpoint(checkpoint, weights_only=False)  # the full state (said: Lightning logs its default)
+        resuming.save_whole(trainer, checkpoint)  # the full state
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
     summary = {"checkpoint": str(checkpoint), "metrics": metrics, "steps": trainer.global_step, "seconds": seconds}

@@ -13,18 +13,22 @@ draws the same noise as one that was never stopped.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import Checkpoint
+from lightning.pytorch.callbacks import Checkpoint, ModelCheckpoint
 
 from panoptes import signals
-from panoptes.errors import ConfigError, MissingFileError
+from panoptes.errors import ConfigError, MissingFileError, on_path
+from panoptes.training.checkpoint import CheckpointError
 
+log = logging.getLogger(__name__)
 RUN_RECORD = "run.json"
 RESUME_CKPT = "resume.ckpt"
 
@@ -49,6 +53,36 @@ def checkpoints(run_dir: Path) -> list[Path]:
     """The run's checkpoints, newest first."""
     files = [p for p in (Path(run_dir) / "checkpoints").glob("*.ckpt") if p.is_file()]
     return sorted(files, key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+
+def damaged(path: Path) -> str | None:
+    """Why a checkpoint file cannot be what it says (truncated, a damaged member), or None. Reads the
+    whole zip archive once to check every member's CRC."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        return f"truncated or damaged ({e})"
+    return f"damaged (member {bad} fails its CRC check)" if bad else None
+
+
+def resume_point(run_dir: Path) -> Path:
+    """The newest intact checkpoint of a run. A damaged newer one (a resume point cut short by a full
+    disk or a crash) is passed over with a warning that names both files."""
+    files, passed = checkpoints(run_dir), []
+    for path in files:
+        why = damaged(path)
+        if why is None:
+            for skipped, reason in passed:
+                log.warning("%s is %s: resuming from the intact %s instead", skipped, reason, path.name)
+            return path
+        passed.append((path, why))
+    raise CheckpointError(
+        f"--resume {run_dir}: every checkpoint is damaged ({', '.join(p.name for p in files)})",
+        hint="start the run again without --resume",
+    )
 
 
 def latest_run(experiment_dir: Path) -> Path:
@@ -77,6 +111,33 @@ def check_run_dir(run_dir: Path) -> Path:
     return run_dir
 
 
+def save_whole(trainer, path: Path, write: Callable[[Path], None] | None = None) -> None:
+    """Save the trainer's full state (or ``write(tmp)``) to a temporary file renamed onto ``path``:
+    never a half-written checkpoint. Every rank calls it (the strategy writes on rank 0). A failed
+    save (a full or read-only disk) removes the temporary file and names the folder."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with on_path(path.parent, f"save the checkpoint {path.name} in"):
+            (write or (lambda p: trainer.save_checkpoint(p, weights_only=False)))(tmp)
+            if trainer.is_global_zero:
+                os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+class WholeModelCheckpoint(ModelCheckpoint):
+    """Lightning's ``ModelCheckpoint`` (``last.ckpt`` at epoch ends), written through ``save_whole``:
+    Lightning's own save overwrites the file in place, so a full disk would destroy the last one."""
+
+    def _save_checkpoint(self, trainer, filepath: str) -> None:
+        save_whole(
+            trainer, Path(filepath), lambda tmp: super(WholeModelCheckpoint, self)._save_checkpoint(trainer, str(tmp))
+        )
+        self._last_checkpoint_saved = filepath
+
+
 class SafePointCheckpoint(Checkpoint):
     """Saves ``checkpoints/resume.ckpt`` at safe points (after the optimiser step, the EMA update and
     the step counters moved) and turns a pending SIGINT/SIGTERM into ``StopRequested`` after saving.
@@ -90,10 +151,7 @@ class SafePointCheckpoint(Checkpoint):
 
     def save(self, trainer) -> Path:
         path = self.dirpath / RESUME_CKPT
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        trainer.save_checkpoint(tmp, weights_only=False)  # every rank calls it; the strategy writes on rank 0
-        if trainer.is_global_zero:
-            os.replace(tmp, path)  # never a half-written resume point
+        save_whole(trainer, path)
         self.last_saved = (path, trainer.global_step)
         return path
 

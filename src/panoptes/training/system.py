@@ -16,7 +16,7 @@ from panoptes.data.statistics import NormalizerStats
 from panoptes.keys import ACTION, LOSS, Batch, PolicyObservation
 from panoptes.policy.model import WholeBodyPolicy
 from panoptes.robot.description import RobotDescription
-from panoptes.training.checkpoint import CHECKPOINT_KEY, finish_checkpoint, restore_frozen_encoder
+from panoptes.training.checkpoint import CHECKPOINT_KEY, check_fits, finish_checkpoint, restore_frozen_encoder
 
 __all__ = ["CHECKPOINT_KEY", "PolicySystem"]
 
@@ -76,3 +76,4 @@ class PolicySystem(pl.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         restore_frozen_encoder(checkpoint, self.policy)  # resuming: the frozen encoder is not in the file
+        check_fits(self, checkpoint["state_dict"], "the checkpoint being resumed")  # before Lightning loads it

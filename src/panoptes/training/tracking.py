@@ -21,6 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from panoptes.errors import BusyError
+
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
@@ -37,14 +39,22 @@ def is_locked_error(error: BaseException) -> bool:
 
 
 def retry_locked(fn: Callable[[], T], what: str = "the MLflow store") -> T:
-    """Run ``fn``, retrying while sqlite reports ``database is locked`` (another writer's transaction)."""
-    delay = 0.05
+    """Run ``fn``, retrying with back-off while sqlite reports ``database is locked`` (another writer's
+    transaction); still locked after the last try, a ``BusyError`` that names ``what``."""
+    delay, start = 0.05, time.monotonic()
     for attempt in range(RETRIES):
         try:
             return fn()
         except Exception as e:  # sqlalchemy's OperationalError arrives wrapped in MlflowException
-            if not is_locked_error(e) or attempt == RETRIES - 1:
+            if not is_locked_error(e):
                 raise
+            if attempt == RETRIES - 1:
+                raise BusyError(
+                    f"{what} is locked by another process (still after {RETRIES} tries in "
+                    f"{time.monotonic() - start:.0f} s)",
+                    hint="wait for the other process to finish or stop it, or log to another store "
+                    "(tracking.uri=..., --mlflow-uri)",
+                ) from None
             log.info("%s is locked by another process; retrying in %.2f s", what, delay)
             time.sleep(delay)
             delay *= 2
@@ -66,17 +76,18 @@ def open_store(uri: str, experiment: str | None = None, artifact_location: str |
     with open(path.with_name(path.name + ".lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            client = MlflowClient(tracking_uri=uri)
-            retry_locked(lambda: client.search_experiments(max_results=1))  # creates/migrates the tables
-            _ensure_experiment(client, experiment, artifact_location)
+            what = f"the MLflow store {path}"
+            client = retry_locked(lambda: MlflowClient(tracking_uri=uri), what)  # it reads the tables
+            retry_locked(lambda: client.search_experiments(max_results=1), what)  # creates/migrates the tables
+            _ensure_experiment(client, experiment, artifact_location, what)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return client
 
 
-def _ensure_experiment(client, name: str | None, artifact_location: str | None) -> None:
-    if name and retry_locked(lambda: client.get_experiment_by_name(name)) is None:
-        retry_locked(lambda: client.create_experiment(name, artifact_location=artifact_location))
+def _ensure_experiment(client, name: str | None, artifact_location: str | None, what: str = "the MLflow store") -> None:
+    if name and retry_locked(lambda: client.get_experiment_by_name(name), what) is None:
+        retry_locked(lambda: client.create_experiment(name, artifact_location=artifact_location), what)
 
 
 def process_start(pid: int) -> str | None:

@@ -8,12 +8,13 @@ they receive the model and data from the environment.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 from typing import Any, ClassVar
 
 import numpy as np
 
+from panoptes.errors import ConfigError
 from panoptes.sim.scene import SceneBuilder
 
 
@@ -102,7 +103,16 @@ class TaskEntry:
     description: str
 
     def make(self, **overrides: Any) -> SimTask:
-        opts = replace(self.options, **overrides) if overrides else self.options
+        known = [f.name for f in fields(self.options)]
+        unknown = sorted(set(overrides) - set(known))
+        if unknown:
+            raise ConfigError(f"task {self.name!r} has no option(s) {unknown}; its options are {known}")
+        try:
+            opts = replace(self.options, **overrides) if overrides else self.options
+        except (TypeError, ValueError) as e:  # a value the options' own checks refuse
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"task {self.name!r}: {e}") from None
         return self.task_class(opts)
 
 
