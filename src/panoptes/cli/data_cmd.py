@@ -168,6 +168,7 @@ def run_import_lerobot(args: argparse.Namespace) -> int:
             mapping=mapping,
             jpeg_quality=args.jpeg_quality,
             progress=bar.update,
+            log=lambda m: bar.write(m, file=sys.stderr),  # a line per episode, a terminal or not
         )
     print(f"{report['episodes']} episodes, {report['frames']} frames imported into {args.out}")
     return 0

@@ -184,6 +184,15 @@ def _iter_samples(src: EpisodeSource, select: Callable[[str], bool] | None) -> I
             yield key, fields
 
 
+def _later_index(episode_id: str, key: str, index: int, stop: int) -> int | None:
+    """The step of ``key`` when it is a later sample of the same episode (samples went missing)."""
+    prefix = f"{episode_id}_"
+    tail = key[len(prefix) :] if key.startswith(prefix) else ""
+    if not tail.isdigit() or sample_key(episode_id, int(tail)) != key:
+        return None
+    return int(tail) if index < int(tail) < stop else None
+
+
 def has_end_marker(path: Path) -> bool:
     """Whether a tar ends with its end-of-archive blocks. tarfile's stream reader ends silently when a
     file is cut at a member boundary; a whole archive ends in two zero blocks, which no member's data
@@ -218,7 +227,16 @@ def iter_raw_samples(
                 return
             expected = sample_key(src.episode_id, index)
             if key != expected:
-                raise CorruptShardError(src.path, last_key, f"found sample {key!r} where {expected!r} belongs", index)
+                later = _later_index(src.episode_id, key, index, stop)
+                if not skip_corrupt or later is None:
+                    raise CorruptShardError(
+                        src.path, last_key, f"found sample {key!r} where {expected!r} belongs", index
+                    )
+                # samples index..later-1 are missing: lose those, and go on with the one found
+                lost = CorruptSampleError(src.path, expected, f"missing: the shard goes on with {key!r}")
+                for i in range(index, later):
+                    yield RawSample(index=i, key=sample_key(src.episode_id, i), meta=None, jpegs={}, error=lost)
+                index = later
             pending, index = (index, key, fields), index + 1
         if pending is not None:
             if not wanted <= set(pending[2]) and not has_end_marker(src.path):

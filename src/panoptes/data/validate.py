@@ -99,6 +99,7 @@ def validate_dataset(
         )
     if manifest.get("stats") != build_manifest({}, _entries(manifest))["stats"]:
         report.add(mpath, None, "stats disagree with the episodes' min/max")
+    _check_one_kind_of_data(manifest, mpath, report)
     listed = {e["shard"] for e in manifest["episodes"]}
     for stray in sorted(p.name for p in root.glob("*.tar") if p.name not in listed):
         report.add(
@@ -112,6 +113,24 @@ def validate_dataset(
     if len(distinct) > 1:
         report.add(root, None, f"images come in several sizes {sorted(distinct)}; batches need one size")
     return report
+
+
+def _check_one_kind_of_data(manifest: dict[str, Any], mpath: Path, report: DatasetReport) -> None:
+    """Episodes whose own notes (``task``, ``render``, ``source_hz``) say they are other data than the
+    manifest's header (a folder relabelled by an older writer, or assembled by hand)."""
+    header_task, size = manifest.get("task"), manifest.get("image_size")
+    tasks: dict[str, list[str]] = {}
+    for e in manifest["episodes"]:
+        info = e.get("info") or {}
+        if info.get("task") is not None:
+            tasks.setdefault(str(info["task"]), []).append(e["id"])
+        render = info.get("render")
+        if size is not None and isinstance(render, list) and [render[1], render[0]] != list(size):
+            report.add(mpath, e["id"], f"episode rendered at {render[0]}x{render[1]}, the manifest says {size} (H, W)")
+    if len(tasks) > 1 or (tasks and header_task is not None and set(tasks) != {header_task}):
+        counts = ", ".join(f"{t}: {len(ids)} (e.g. {ids[0]})" for t, ids in sorted(tasks.items()))
+        report.add(mpath, None, f"episodes of several tasks ({counts}) in a folder of task {header_task!r}; "
+                   "one folder holds one task")  # fmt: skip
 
 
 def _entries(manifest: dict[str, Any]) -> list[EpisodeEntry]:

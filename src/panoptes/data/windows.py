@@ -24,8 +24,10 @@ every rank's batch count, and logs a warning.
 from __future__ import annotations
 
 import base64
+import errno
 import logging
 import pickle
+import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from itertools import islice
@@ -385,7 +387,23 @@ class WindowLoader(DataLoader):
         self.dataset.set_epoch(epoch)
         skip = self._resume_at[1] if self._resume_at and self._resume_at[0] == epoch else 0
         self._resume_at = None
-        return self._batches(super().__iter__(), epoch, skip)
+        return self._batches(self._start_workers(), epoch, skip)
+
+    def _start_workers(self) -> Iterator[dict[str, Any]]:
+        """``DataLoader.__iter__``; a /dev/shm too full for the workers' queues and semaphores says so.
+        The half-built iterator is freed before the error is raised, with the hook that would report
+        its ``__del__`` failing on what it never built silenced, so the error ends the output."""
+        hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
+        try:
+            try:
+                return super().__iter__()
+            except OSError as e:
+                if self.num_workers == 0 or e.errno != errno.ENOSPC:
+                    raise
+            # here the OSError and its frames (holding the half-built iterator) are gone
+        finally:
+            sys.unraisablehook = hook
+        raise shm_exhausted()
 
     # Resuming mid-epoch: Lightning saves and restores loaders that have these two methods. The epoch
     # plan depends only on (seed, epoch), so a resumed epoch replays it and drops the batches already
@@ -466,8 +484,11 @@ def _from_workers(batches: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]
     except RuntimeError as e:
         if not is_shm_exhausted(e):
             raise
-        raise UserError(f"the data loader's workers ran out of shared memory (/dev/shm{_shm_free()})",
-                        hint=SHM_HINT) from None  # fmt: skip
+        raise shm_exhausted() from None
+
+
+def shm_exhausted() -> UserError:
+    return UserError(f"the data loader's workers ran out of shared memory (/dev/shm{_shm_free()})", hint=SHM_HINT)
 
 
 def is_shm_exhausted(error: BaseException) -> bool:

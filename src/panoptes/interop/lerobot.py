@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from panoptes import signals
 from panoptes.data.schema import StepRecord
 from panoptes.data.validate import DatasetReport
 from panoptes.data.writer import ShardWriter
@@ -308,7 +310,10 @@ def import_lerobot(
     mapping: dict[str, Any] | None = None,
     jpeg_quality: int = 95,
     progress=None,
+    log: Callable[[str], None] = lambda message: None,
 ) -> dict[str, Any]:
+    """Every episode of ``root`` into ``out`` (those already there are skipped); ``log`` gets a line
+    per episode. A SIGINT/SIGTERM keeps the committed episodes and says which."""
     import pyarrow.parquet as pq
 
     from panoptes.interop.video import VideoReader
@@ -334,11 +339,12 @@ def import_lerobot(
     done = {e.id for e in writer.entries}
     readers: dict[Path, VideoReader] = {}
     tables: dict[Path, Any] = {}
-    frames = 0
+    frames, imported = 0, []
     try:
         for ep in episodes:
             episode_id = str(ep.get("panoptes/episode_id") or f"lerobot-{int(ep['episode_index']):06d}")
             if episode_id in done:
+                log(f"episode {ep['episode_index']} ({episode_id}): already imported, skipped")
                 continue
             path = data_file(root, info, ep)
             if path not in tables:
@@ -376,6 +382,13 @@ def import_lerobot(
                     info={"source": str(root), "lerobot_episode": int(ep["episode_index"]), "tasks": ep.get("tasks")}
                 )
             frames += L
+            imported.append(episode_id)
+            log(f"episode {ep['episode_index']} ({episode_id}): imported, {L} steps")
+    except signals.Interrupted as e:
+        e.kept = [f"{len(imported)} episode(s) imported into {out} now ({', '.join(imported[-3:]) or 'none'}"
+                  f"{', ...' if len(imported) > 3 else ''}), {len(done)} there before"]  # fmt: skip
+        e.resume = f"panoptes data import lerobot {root} --out {out} (the same options; done episodes are skipped)"
+        raise
     finally:
         for r in readers.values():
             r.close()

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from panoptes import signals
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.errors import ConfigError
@@ -219,6 +220,7 @@ def import_release_dataset(
         control_hz=settings.source_hz,
         source=f"robopanoptes-release:{ds.path.name}",
         task=settings.task or stem,
+        image_size=tuple(ds.image_shape) if ds.image_shape else None,
         jpeg_quality=settings.jpeg_quality,
     )
     done = {e.id for e in writer.entries}
@@ -238,11 +240,20 @@ def import_release_dataset(
                 result.status = "skipped"
                 if progress:
                     progress(len(resample_indices(e - s, settings.source_hz, settings.obs_hz)))
+                log(f"episode {k} ({result.episode_id}): already imported, skipped")
                 continue
             _import_episode(ds, k, writer, kinematics, settings, result, pool, progress)
             report.frames_written += result.steps
             if result.status == "refused":
-                log(f"episode {k} refused: {result.reason}")
+                log(f"episode {k} ({result.episode_id}) refused: {result.reason}")
+            else:
+                log(f"episode {k} ({result.episode_id}): imported, {result.source_steps} -> {result.steps} steps")
+    except signals.Interrupted as e:
+        new = [r.episode_id for r in report.episodes if r.status == "imported" and r.steps]
+        e.kept = [f"{len(new)} episode(s) imported into {out} now ({', '.join(new[-3:]) or 'none'}"
+                  f"{', ...' if len(new) > 3 else ''}), {len(done)} there before"]  # fmt: skip
+        e.resume = f"panoptes data import robopanoptes-zarr {ds.path} --out {out} (the same options)"
+        raise
     finally:
         pool.shutdown()
         ds.close()
