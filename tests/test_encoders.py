@@ -8,6 +8,7 @@ import torch
 from panoptes import catalogue
 from panoptes.config import EncoderConfig
 from panoptes.encoders import RANDOM_WEIGHTS, EncoderSpec, VisionEncoder, build_encoder
+from panoptes.errors import ConfigError
 
 SMALL = 32  # input side for the loop: a ViT-B/16 then sees 2 x 2 patches
 
@@ -139,7 +140,7 @@ def test_wrong_weights_file_is_refused(monkeypatch, tmp_path):
     wrong = tmp_path / "tiny.pt"
     torch.save(tiny_cnn_backbone().state_dict(), wrong)
     monkeypatch.setenv("PANOPTES_CLIP_WEIGHTS", str(wrong))
-    with pytest.raises(RuntimeError, match=r"tiny.pt do not match"):
+    with pytest.raises(ConfigError, match=r"tiny.pt do not fit VisionTransformer: \d+ layer\(s\) missing"):
         build_encoder(EncoderConfig(name="clip-vit-b16", input_size=SMALL))
 
 

@@ -312,3 +312,17 @@ def test_stdout_closed_by_its_reader_ends_quietly(place):
                        stderr=subprocess.PIPE, text=True, env=env, timeout=120)  # fmt: skip
     os.close(write)
     assert r.returncode == 141 and r.stderr == "", r.stderr
+
+
+def test_a_truncated_resume_point_falls_back_to_the_intact_last_checkpoint(place):
+    import shutil
+
+    run = place["root"] / "cut-run"
+    shutil.copytree(trained_run(place), run)
+    resume_ckpt = run / "checkpoints" / "resume.ckpt"
+    whole = (run / "checkpoints" / "last.ckpt").read_bytes()
+    resume_ckpt.write_bytes(whole[: len(whole) // 2])  # a resume point cut short, and the newest file
+    r = cli("train", "--resume", str(run), cwd=place["root"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"{resume_ckpt} is truncated or damaged" in r.stderr, r.stderr[-3000:]
+    assert "resuming from the intact last.ckpt instead" in r.stderr

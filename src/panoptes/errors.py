@@ -62,6 +62,10 @@ class PathError(UserError, OSError):
         self.errno = errno
 
 
+class PathExistsError(PathError, FileExistsError):
+    """Something is already where a new file or folder was asked for."""
+
+
 # errno -> (what it means, what to do); the errors that a path someone gave us can cause.
 _OS_ADVICE: dict[int, tuple[str, str]] = {
     _errno.ENOSPC: ("no space left on the device", "free some space, or write to a folder on another disk"),
@@ -86,7 +90,8 @@ def path_error(error: OSError, path: object, doing: str, hint: str | None = None
     if error.errno == _errno.ENOENT:
         return MissingFileError(f"cannot {doing} {where}: it does not exist", hint=hint or "check the path")
     meaning, advice = _OS_ADVICE.get(error.errno or 0, (error.strerror or str(error), "check the path"))
-    return PathError(f"cannot {doing} {where}: {meaning}", hint=hint or advice, errno=error.errno)
+    kind = PathExistsError if error.errno == _errno.EEXIST else PathError
+    return kind(f"cannot {doing} {where}: {meaning}", hint=hint or advice, errno=error.errno)
 
 
 def is_path_error(error: BaseException) -> bool:

@@ -21,7 +21,7 @@ import torch
 
 from panoptes.data.reader import episode_sources, iter_step_chunks
 from panoptes.data.writer import read_manifest
-from panoptes.errors import DataError, PathError
+from panoptes.errors import DataError, PathExistsError
 from panoptes.interop.lerobot import (
     CAMERA_POSE,
     CAMERA_VALID,
@@ -64,7 +64,7 @@ def export_lerobot(
 
     root, out = Path(root), Path(out)
     if out.exists():
-        raise PathError(f"{out} exists; LeRobotDataset roots must be new folders", hint="choose another --out")
+        raise PathExistsError(f"{out} exists; LeRobotDataset roots must be new folders", hint="choose another --out")
     manifest = read_manifest(root)
     fps = float(manifest.get("obs_hz") or 0)
     if fps <= 0 or abs(fps - round(fps)) > 1e-9:
