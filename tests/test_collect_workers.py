@@ -86,7 +86,7 @@ def test_a_worker_stopped_mid_episode_is_named_after_the_deadline(tmp_path, stop
     lines = stderr.strip().splitlines()
     assert proc.returncode == 2 and "Traceback" not in stderr, stderr
     assert lines[-2].startswith("error: ") and f"worker pid {victim} is stopped" in lines[-2], stderr
-    assert f"{kept} episode(s) were committed" in lines[-2] and f"the {kept} episode(s)" in lines[-1], stderr
+    assert f"the {kept} episode(s) committed before are kept in {out}" in lines[-1], stderr
     assert 1 <= kept < 4 and len(list(out.glob("*.tar"))) == kept
     assert not [p for p in children(os.getpid()) if p == victim] or not Path(f"/proc/{victim}").exists()
 

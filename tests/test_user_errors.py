@@ -79,9 +79,10 @@ def mount_tmpfs(place, name: str, options: str) -> Path:
 
 def trained_run(place) -> Path:
     if "run" not in place:
-        r = cli(*train_args(place), cwd=place["root"])
+        out = place["root"] / "trained"  # a folder of its own: the other rows leave runs without checkpoints
+        r = cli(*train_args(place, f"output_dir={out}"), cwd=place["root"])
         assert r.returncode == 0, r.stderr
-        place["run"] = next((place["root"] / "runs" / "whole_body").iterdir())
+        (place["run"],) = (out / "whole_body").iterdir()
     return place["run"]
 
 
@@ -102,13 +103,22 @@ def corrupt_jpeg(place):
 
 
 class Malicious:
-    """Unpickling it would run a shell command (creating a file): it must be refused, and not run."""
+    """Unpickling it would call ``fn(*args)`` (which creates a file): it must be refused, and not run."""
 
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
+    def __init__(self, fn, *args) -> None:
+        self.fn, self.args = fn, args
 
     def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
+        return (self.fn, self.args)
+
+
+def payloads(marker: Path) -> dict[str, Malicious]:
+    return {
+        "os.system": Malicious(os.system, f"touch {marker}"),
+        "eval": Malicious(eval, f"__import__('os').system('touch {marker}')"),
+        "exec": Malicious(exec, f"import pathlib; pathlib.Path({str(marker)!r}).touch()"),
+        "subprocess": Malicious(subprocess.call, ["touch", str(marker)]),
+    }
 
 
 def row_describe_folder(p):
@@ -161,16 +171,36 @@ def row_zarr_truncated(p):
     return ["data", "import", "robopanoptes-zarr", str(f), "--out", str(p["root"] / "z2")], [str(f)]
 
 
+def row_zarr_corrupt_chunk(p):
+    from release_fixtures import make_release_episodes, write_release_zarr
+
+    good = write_release_zarr(
+        p["root"] / "good.zarr.zip", make_release_episodes(get_robot("robopanoptes"), [14, 10, 8])
+    )
+    bad = p["root"] / "garbled.zarr.zip"
+    with zipfile.ZipFile(good) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            if info.filename == "data/camera7_rgb/20.0.0.0":  # episode 1 (rows 14..23), its step 6
+                data = b"\x00garbage" + data[8:]
+            zout.writestr(info, data)
+    argv = ["data", "import", "robopanoptes-zarr", str(bad), "--out", str(p["root"] / "z3"), "--obs-hz", "30"]
+    return argv, [str(bad), "episode 1 step 6", "camera7_rgb"]
+
+
 def row_checkpoint_import_not_a_checkpoint(p):
     f = p["root"] / "noise.ckpt"
     f.write_bytes(os.urandom(3000))
     return ["checkpoint", "import", "robopanoptes", str(f), "--out", str(p["root"] / "o.ckpt")], [str(f)]
 
 
-def row_checkpoint_import_malicious_pickle(p):
-    f, marker = p["root"] / "evil.ckpt", p["root"] / "pwned"
-    torch.save({"state_dicts": Malicious(marker)}, f, pickle_module=pickle)
-    return ["checkpoint", "import", "robopanoptes", str(f), "--out", str(p["root"] / "o2.ckpt")], [str(f)]
+def malicious_row(kind: str):
+    def row(p):
+        f, marker = p["root"] / f"evil-{kind}.ckpt", p["root"] / "pwned"
+        torch.save({"state_dicts": payloads(marker)[kind]}, f, pickle_module=pickle)
+        return ["checkpoint", "import", "robopanoptes", str(f), "--out", str(p["root"] / "o2.ckpt")], [str(f)]
+
+    return row
 
 
 def row_lerobot_import_missing(p):
@@ -260,8 +290,9 @@ ROWS = {
     "validate random tars": Row(row_validate_random_tars),
     "zarr import of a non-zip": Row(row_zarr_not_a_zip),
     "zarr import of a truncated zip": Row(row_zarr_truncated),
+    "zarr import of a corrupt chunk": Row(row_zarr_corrupt_chunk),
     "checkpoint import of noise": Row(row_checkpoint_import_not_a_checkpoint),
-    "checkpoint import of a malicious pickle": Row(row_checkpoint_import_malicious_pickle),
+    **{f"checkpoint import of a malicious pickle ({k})": Row(malicious_row(k)) for k in payloads(Path("x"))},
     "lerobot import of a missing root": Row(row_lerobot_import_missing),
     "lerobot export onto a folder": Row(row_lerobot_export_existing),
     "encoder.weights=random bytes": Row(row_encoder_weights_random_bytes),
@@ -297,7 +328,7 @@ def test_bad_input_is_one_or_two_lines_and_exit_2(place, name):
     assert "Traceback" not in err and "weights_only" not in err, err[-3000:]
     for needle in needles:
         assert needle in "\n".join(lines[at:]), (needle, lines[at:])
-    if name == "checkpoint import of a malicious pickle":
+    if name.startswith("checkpoint import of a malicious pickle"):
         assert not (place["root"] / "pwned").exists()  # refused without running it
     if name.startswith("disk full"):
         assert not [p for p in (place["root"]).rglob("*.tmp")], "a temporary file was left behind"

@@ -171,7 +171,7 @@ def collect(cfg: CollectConfig) -> CollectSummary:
             first = set(range(cfg.seed, cfg.seed + cfg.workers))  # each worker's first: it starts too
             wait = cfg.episode_deadline(task.episode_seconds)
             results = pool.results([cfg.seed + k for k in range(cfg.episodes)],
-                                   lambda s: wait + (cfg.worker_start_s if s in first else 0.0), summary, cfg.out)  # fmt: skip
+                                   lambda s: wait + (cfg.worker_start_s if s in first else 0.0))  # fmt: skip
         for k in range(cfg.episodes):
             seed = cfg.seed + k
             recorder = writer.episode()
@@ -250,7 +250,7 @@ class EpisodeWorkers:
             self.procs.append(proc)
             self.conns.append(parent)
 
-    def results(self, seeds: list[int], deadline_s, summary: CollectSummary, out: str):
+    def results(self, seeds: list[int], deadline_s):
         """``(seed, score, records)`` in seed order (so datasets do not depend on timing);
         ``deadline_s(seed)`` is the longest time one episode may take from when its worker got it."""
         from multiprocessing.connection import wait
@@ -263,18 +263,21 @@ class EpisodeWorkers:
                     holding[w] = (todo[0], time.monotonic())
                     self.conns[w].send(todo.pop(0))
             while seed not in done:
-                w, (held, since) = next((w, h) for w, h in holding.items() if h[0] == seed)
+                w, since = next((w, t) for w, (s, t) in holding.items() if s == seed)
                 left = since + deadline_s(seed) - time.monotonic()
                 ready = wait([self.conns[v] for v in holding], timeout=max(left, 0.0))
                 if not ready and left <= 0:
-                    raise self._stalled(w, seed, deadline_s(seed), summary, out)
+                    raise self._stalled(w, seed, deadline_s(seed))
                 for conn in ready:
                     v = self.conns.index(conn)
                     try:
                         kind, value = conn.recv()
                     except EOFError:
-                        raise RuntimeError(f"collection worker pid {self.procs[v].pid} died "
-                                           f"(exit code {self.procs[v].exitcode})") from None  # fmt: skip
+                        proc = self.procs[v]
+                        proc.join(timeout=5)
+                        raise UserError(f"collection worker pid {proc.pid} ended without its episode "
+                                        f"(exit code {proc.exitcode})",
+                                        hint="a signal or the kernel's OOM killer? try fewer --workers") from None  # fmt: skip
                     if kind == "error":
                         raise value
                     done[value[0]] = value
@@ -284,11 +287,10 @@ class EpisodeWorkers:
                         conn.send(todo.pop(0))
             yield done.pop(seed)
 
-    def _stalled(self, w: int, seed: int, deadline: float, summary: CollectSummary, out: str) -> StalledWorker:
+    def _stalled(self, w: int, seed: int, deadline: float) -> StalledWorker:
         pid = self.procs[w].pid
         return StalledWorker(
-            f"episode seed {seed} did not arrive within {deadline:.0f} s: worker pid {pid} is "
-            f"{_process_state(pid)}; {summary.committed} episode(s) were committed to {out}",
+            f"episode seed {seed} did not arrive within {deadline:.0f} s: worker pid {pid} is {_process_state(pid)}",
             hint=f"if it was stopped, collect the rest with --seed {seed} (--episode-timeout sets the wait)",
         )
 
