@@ -78,12 +78,18 @@ def mount_tmpfs(place, name: str, options: str) -> Path:
 
 
 def trained_run(place) -> Path:
+    """A copy of one trained run, fresh for each caller (a refused resume may still touch its folder)."""
+    import shutil
+
     if "run" not in place:
         out = place["root"] / "trained"  # a folder of its own: the other rows leave runs without checkpoints
         r = cli(*train_args(place, f"output_dir={out}"), cwd=place["root"])
         assert r.returncode == 0, r.stderr
         (place["run"],) = (out / "whole_body").iterdir()
-    return place["run"]
+    place["copies"] = place.get("copies", 0) + 1
+    copy = place["root"] / "run-copies" / f"{place['run'].name}-{place['copies']}"
+    shutil.copytree(place["run"], copy)
+    return copy
 
 
 # ---- the rows: each returns (argv, the strings the error must name), preparing what it needs ----------
@@ -346,10 +352,7 @@ def test_stdout_closed_by_its_reader_ends_quietly(place):
 
 
 def test_a_truncated_resume_point_falls_back_to_the_intact_last_checkpoint(place):
-    import shutil
-
-    run = place["root"] / "cut-run"
-    shutil.copytree(trained_run(place), run)
+    run = trained_run(place)
     resume_ckpt = run / "checkpoints" / "resume.ckpt"
     whole = (run / "checkpoints" / "last.ckpt").read_bytes()
     resume_ckpt.write_bytes(whole[: len(whole) // 2])  # a resume point cut short, and the newest file

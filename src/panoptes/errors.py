@@ -6,6 +6,10 @@ traceback, and exits 2. Anything else that escapes a command is a bug in panopte
 traceback. Packages outside ``panoptes`` (the hardware drivers, plugins) subclass ``UserError`` for
 their own faults. Subclasses also derive from the builtin that describes them (``ValueError``,
 ``FileNotFoundError``, ...), so code that caught those before still does.
+
+Errors of the operating system on a path the user gave (a full or read-only disk, no permission, a
+file where a folder belongs) are translated where they happen, with ``on_path(path, doing)``: the
+message names the path and says what to do.
 """
 
 from __future__ import annotations
