@@ -15,14 +15,17 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from panoptes import signals
 from panoptes.data.schema import StepRecord
 from panoptes.data.validate import DatasetReport
 from panoptes.data.writer import ShardWriter
+from panoptes.errors import DataError, MissingFileError
 from panoptes.interfaces import Frame
 from panoptes.robot.description import RobotDescription
 
@@ -38,8 +41,8 @@ DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 
-class LeRobotFormatError(ValueError):
-    pass
+class LeRobotFormatError(DataError):
+    """A LeRobotDataset folder that cannot be read or written as asked; the message names the file."""
 
 
 def feature_stats(x: np.ndarray, image: bool = False) -> dict[str, Any]:
@@ -84,6 +87,10 @@ def _image_stats(x: np.ndarray) -> dict[str, Any]:
 
 def read_info(root: Path) -> dict[str, Any]:
     path = root / "meta" / "info.json"
+    if not Path(root).is_dir():
+        raise MissingFileError(
+            f"{root} does not exist or is not a folder; give the root of a LeRobotDataset v3 (it holds meta/info.json)"
+        )
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -303,7 +310,10 @@ def import_lerobot(
     mapping: dict[str, Any] | None = None,
     jpeg_quality: int = 95,
     progress=None,
+    log: Callable[[str], None] = lambda message: None,
 ) -> dict[str, Any]:
+    """Every episode of ``root`` into ``out`` (those already there are skipped); ``log`` gets a line
+    per episode. A SIGINT/SIGTERM keeps the committed episodes and says which."""
     import pyarrow.parquet as pq
 
     from panoptes.interop.video import VideoReader
@@ -329,11 +339,12 @@ def import_lerobot(
     done = {e.id for e in writer.entries}
     readers: dict[Path, VideoReader] = {}
     tables: dict[Path, Any] = {}
-    frames = 0
+    frames, imported = 0, []
     try:
         for ep in episodes:
             episode_id = str(ep.get("panoptes/episode_id") or f"lerobot-{int(ep['episode_index']):06d}")
             if episode_id in done:
+                log(f"episode {ep['episode_index']} ({episode_id}): already imported, skipped")
                 continue
             path = data_file(root, info, ep)
             if path not in tables:
@@ -371,6 +382,13 @@ def import_lerobot(
                     info={"source": str(root), "lerobot_episode": int(ep["episode_index"]), "tasks": ep.get("tasks")}
                 )
             frames += L
+            imported.append(episode_id)
+            log(f"episode {ep['episode_index']} ({episode_id}): imported, {L} steps")
+    except signals.Interrupted as e:
+        e.kept = [f"{len(imported)} episode(s) imported into {out} now ({', '.join(imported[-3:]) or 'none'}"
+                  f"{', ...' if len(imported) > 3 else ''}), {len(done)} there before"]  # fmt: skip
+        e.resume = f"panoptes data import lerobot {root} --out {out} (the same options; done episodes are skipped)"
+        raise
     finally:
         for r in readers.values():
             r.close()

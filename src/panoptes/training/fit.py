@@ -14,6 +14,7 @@ import yaml
 
 from panoptes import threads
 from panoptes.config import ExperimentConfig
+from panoptes.errors import on_path
 from panoptes.locks import FolderLock
 from panoptes.robot.registry import get_robot
 
@@ -47,7 +48,8 @@ def make_run_dir(cfg: ExperimentConfig) -> Path:
     while run_dir.exists():
         run_dir = Path(cfg.output_dir) / cfg.name / f"{stamp}-seed{cfg.train.seed}-{n}"
         n += 1
-    run_dir.mkdir(parents=True)
+    with on_path(cfg.output_dir, "create the run folder in (output_dir)"):
+        run_dir.mkdir(parents=True)
     return run_dir
 
 
@@ -144,7 +146,7 @@ def train(
     try:
         if resume:
             os.environ[RUN_DIR_ENV] = str(resume.resolve())
-        resume_from = resuming.checkpoints(resume)[0] if resume else None
+        resume_from = resuming.resume_point(resume) if resume else None
         run_dir, owner = resolve_run_dir(cfg)
         if owner and lock is None:
             lock = lock_run_dir(run_dir)  # held for the whole fit: a --resume of this run meanwhile is refused
@@ -178,7 +180,7 @@ def _train(
     callbacks: list | None,
 ) -> TrainResult:
     import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+    from lightning.pytorch.callbacks import TQDMProgressBar
 
     from panoptes import signals
     from panoptes.data.datamodule import DemoDataModule
@@ -191,7 +193,8 @@ def _train(
 
     resume = resume_from is not None
     if owner:
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        with on_path(run_dir, "write config.yaml in"):
+            (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
     system = PolicySystem(cfg, robot)
     datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
@@ -204,7 +207,9 @@ def _train(
         tracking.sweep_stale_runs(client, cfg.tracking.experiment)
         run_id = resuming.run_record(run_dir).get("mlflow_run_id") if resume else None
         logger = mlflow_logger(cfg, run_dir, {**(tags or {}), **tracking.owner_tags()}, run_id=run_id)
-    ckpt_cb = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1)
+    ckpt_cb = resuming.WholeModelCheckpoint(
+        dirpath=run_dir / "checkpoints", filename="last", save_last=False, save_top_k=1
+    )
     safe_cb = resuming.SafePointCheckpoint(run_dir / "checkpoints", cfg.train.checkpoint_every_n_steps)
     cbs: list = [ckpt_cb, safe_cb, *(callbacks or []), *panoptes_callbacks(cfg, run_dir)]
     if cfg.ema.enabled:
@@ -258,7 +263,7 @@ def _train(
     if (
         not checkpoint.exists()
     ):  # ModelCheckpoint saves at epoch ends; a max_steps/max_minutes stop mid-epoch still saves
-        trainer.save_checkpoint(checkpoint, weights_only=False)  # the full state (said: Lightning logs its default)
+        resuming.save_whole(trainer, checkpoint)  # the full state
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["train/steps_per_s"] = trainer.global_step / seconds if seconds > 0 else 0.0
     summary = {"checkpoint": str(checkpoint), "metrics": metrics, "steps": trainer.global_step, "seconds": seconds}
