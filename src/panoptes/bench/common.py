@@ -34,6 +34,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
+from queue import Empty
 from typing import Any
 
 import numpy as np
@@ -348,7 +349,7 @@ def isolated(fn: Callable[..., dict[str, Any]], timeout_s: float = 3600, **kwarg
     proc.start()
     try:
         status, payload = queue.get(timeout=timeout_s)
-    except Exception as e:
+    except Empty as e:  # the child neither answered nor failed within timeout_s
         proc.kill()
         raise RuntimeError(f"{fn.__qualname__} did not finish in {timeout_s:.0f} s in its benchmark process") from e
     proc.join()
