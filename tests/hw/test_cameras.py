@@ -98,7 +98,10 @@ def test_a_device_that_cannot_be_opened_fails_fast(tmp_path):
     not_a_camera.write_bytes(b"")
     cam = CameraConfig(name="head_tip", device=str(not_a_camera))
     t0 = time.monotonic()
-    with pytest.raises(CameraStartError, match=r"head_tip .*open_failed"):
+    # the capture process's reason reaches the user
+    with pytest.raises(
+        CameraStartError, match=r"head_tip .*open_failed.*OSError: camera head_tip: OpenCV could not open"
+    ):
         CameraRig(CameraRigConfig(devices=(cam,), ready_timeout_s=10)).connect()
     assert time.monotonic() - t0 < 5
 

@@ -13,6 +13,7 @@ import os
 import time
 from dataclasses import dataclass
 from enum import IntEnum
+from multiprocessing.queues import SimpleQueue
 
 import numpy as np
 
@@ -44,6 +45,7 @@ class CaptureSpec:
     life: int  # how many times this camera's process was started before
     max_consecutive_failures: int
     owner_pid: int  # the rig's process: when it is gone, so is this one
+    open_errors: SimpleQueue  # (slot index, why the source did not open), read by the rig
 
 
 class V4LSource:
@@ -144,8 +146,10 @@ def capture_main(spec: CaptureSpec) -> None:
     slot.set("heartbeat", time.monotonic())
     try:
         source = open_source(cam, spec.index, spec.life)
-    except Exception:
+    except Exception as e:
         slot.set("status", CaptureStatus.OPEN_FAILED)
+        # SimpleQueue writes to its pipe before put() returns, so the reason survives os._exit
+        spec.open_errors.put((spec.index, f"{type(e).__name__}: {e}"))
         os._exit(EXIT_OPEN_FAILED)
     transform = FrameTransform(cam)
     failures = 0

@@ -97,6 +97,8 @@ class CameraRig:
         self._restarts = [0] * n
         self._restart_at = [0.0] * n
         self._last_exit: list[int | None] = [None] * n
+        self._open_errors = None  # the capture processes' SimpleQueue of (slot, why it did not open)
+        self._open_error: list[str | None] = [None] * n  # the latest reason per camera
         self._deliveries = [0] * n
         self._invalid = [0] * n
         self._ages = [deque(maxlen=600) for _ in range(n)]
@@ -138,6 +140,7 @@ class CameraRig:
         if method is StartMethod.FORKSERVER:
             # imported once in the fork server, not once per camera
             self._ctx.set_forkserver_preload(["cv2", "panoptes_hw.cameras.capture", "panoptes_hw.cameras.fake"])
+        self._open_errors = self._ctx.SimpleQueue()
         self._stop.clear()
         try:
             for k in range(len(self._cams)):
@@ -169,6 +172,9 @@ class CameraRig:
                 p.join(timeout=1.0)
         self._procs = [None] * len(self._cams)
         self._alive = [False] * len(self._cams)
+        if self._open_errors is not None:
+            self._open_errors.close()
+            self._open_errors = None
         if store is not None:
             store.close()
             self._store = None
@@ -194,7 +200,9 @@ class CameraRig:
                 detail = ", ".join(
                     f"{self._cams[k].name} ({self._cams[k].device or self._cams[k].source.value}: "
                     f"{CaptureStatus(int(self._store.slots[k].get('status'))).name.lower()}, "
-                    f"exit code {self._last_exit[k]})"
+                    f"exit code {self._last_exit[k]}"
+                    + (f": {self._open_error[k]}" if k in failed and self._open_error[k] else "")
+                    + ")"
                     for k in ks
                 )
                 raise CameraStartError(
@@ -216,6 +224,7 @@ class CameraRig:
             life=self._lives[k],
             max_consecutive_failures=self.config.max_consecutive_failures,
             owner_pid=os.getpid(),
+            open_errors=self._open_errors,
         )
         p = self._ctx.Process(target=capture_main, args=(spec,), name=f"capture-{self._cams[k].name}", daemon=True)
         p.start()
@@ -235,12 +244,18 @@ class CameraRig:
                     continue
                 if not p.is_alive():
                     p.join(timeout=0)
+                    # the reason is in the pipe before the process exits: read it before the exit
+                    # code is published, so wait_ready never sees one without the other
+                    self._read_open_errors()
                     self._alive[k] = False
                     self._last_exit[k] = p.exitcode
                     self._restarts[k] += 1
                     self._restart_at[k] = now + self.config.restart_backoff_s
                     self._procs[k] = None
-                    logger.warning("camera %s: capture process exited (code %s); restarting", name, p.exitcode)
+                    if p.exitcode == EXIT_OPEN_FAILED:
+                        logger.warning("camera %s: could not open (%s); restarting", name, self._open_error[k])
+                    else:
+                        logger.warning("camera %s: capture process exited (code %s); restarting", name, p.exitcode)
                     continue
                 slot = self._store.slots[k]
                 silent = now - slot.get("heartbeat")
@@ -251,6 +266,14 @@ class CameraRig:
                     logger.warning("camera %s: capture process silent for %.1f s; killing it", name, silent)
                     self._alive[k] = False
                     p.kill()
+
+    def _read_open_errors(self) -> None:
+        """Move the capture processes' reasons for failed opens into ``_open_error`` (supervisor
+        thread only: the one reader of the queue)."""
+        queue = self._open_errors
+        while queue is not None and not queue.empty():
+            k, reason = queue.get()
+            self._open_error[k] = reason
 
     # ---- reading ------------------------------------------------------------------------------
     def latest_frames(self) -> list[Frame]:
