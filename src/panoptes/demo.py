@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -59,7 +58,9 @@ def stage(name: str) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from panoptes.sim.backend import default_gl
+
+    default_gl()  # first: later imports (pytorch-kinematics) import mujoco
     from panoptes.config import load_experiment
     from panoptes.data.writer import read_manifest
     from panoptes.sim.collect import CollectConfig, collect
