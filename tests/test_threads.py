@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from panoptes import threads
+from panoptes import procfs, threads
 from panoptes.bench.common import busy_processes
 
 SRC = os.path.dirname(os.path.dirname(threads.__file__))
@@ -204,7 +204,7 @@ def test_busy_processes_run_for_the_block_only_and_are_not_our_children():
         assert len(pids) == 2
         for pid in pids:
             os.kill(pid, 0)  # alive
-        assert not set(pids) & set(threads._children(os.getpid()))  # another job's load, not ours
+        assert not set(pids) & set(procfs.descendants(os.getpid()))  # another job's load, not ours
     for pid in pids:
         assert (
             not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z"

@@ -42,6 +42,8 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+from panoptes import procfs
+
 log = logging.getLogger(__name__)
 
 SAMPLE_S = 0.25  # how long /proc/stat is sampled
@@ -191,38 +193,16 @@ def reset() -> None:
 # ---- following the load while a stage runs -------------------------------------------------------------
 
 
-def _children(pid: int) -> list[int]:
-    """Live descendants of ``pid`` (data-loader workers, render processes), from
-    ``/proc/PID/task/TID/children``; empty where the kernel does not provide it."""
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tasks = os.listdir(f"/proc/{p}/task")
-        except OSError:
-            continue
-        for tid in tasks:
-            try:
-                with open(f"/proc/{p}/task/{tid}/children") as f:
-                    kids = [int(x) for x in f.read().split()]
-            except (OSError, ValueError):
-                continue
-            out += kids
-            todo += kids
-    return out
-
-
 def own_cpu_jiffies() -> int:
     """CPU time (clock ticks, the unit of /proc/stat) of this process's threads, its live children,
     and the children it has reaped (so a worker that exits between two looks does not turn its CPU
     time into another process's load)."""
     t = os.times()
     total = round((t.children_user + t.children_system) * os.sysconf("SC_CLK_TCK"))
-    for pid in (os.getpid(), *_children(os.getpid())):
+    for pid in (os.getpid(), *procfs.descendants(os.getpid())):
         try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of proc(5))
+            fields = procfs.stat_fields(pid)
+            total += int(fields[procfs.UTIME]) + int(fields[procfs.STIME])
         except (OSError, ValueError, IndexError):
             continue
     return total

@@ -17,6 +17,7 @@ from multiprocessing.queues import SimpleQueue
 
 import numpy as np
 
+from panoptes import procfs
 from panoptes_hw.cameras.config import CameraConfig, CameraSourceKind
 from panoptes_hw.cameras.shm import FLAG_BLACK, FLAG_DARK, FrameStore
 
@@ -108,8 +109,7 @@ class FrameTransform:
 def process_alive(pid: int) -> bool:
     """True while ``pid`` runs; a zombie (killed, not yet reaped) counts as gone."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
+        state = procfs.stat_fields(pid)[procfs.STATE]
     except FileNotFoundError:
         return False
     except OSError:  # no /proc: fall back to signal 0

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from panoptes import procfs
+
 
 def log(message: str) -> None:
     print(f"[bench] {message}", file=sys.stderr, flush=True)
@@ -154,11 +156,8 @@ def busy_processes(n: int, settle_s: float = 0.5, delay_s: float = 0.0) -> Itera
 
 
 def _running(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+    state = procfs.state(pid)
+    return state is not None and state != "Z"
 
 
 # ---- statistics and figures -----------------------------------------------------------------------------
@@ -264,21 +263,6 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _descendants(pid: int) -> list[int]:
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children") as f:
-                    kids = [int(c) for c in f.read().split()]
-                out += kids
-                todo += kids
-        except OSError:
-            continue
-    return out
-
-
 def _pss_mb(pid: int) -> float:
     """Proportional set size: shared pages split between the processes that share them."""
     try:
@@ -306,7 +290,7 @@ class MemorySampler:
     def _run(self) -> None:
         me = os.getpid()
         while not self._stop.is_set():
-            total = sum(_pss_mb(p) for p in [me, *_descendants(me)])
+            total = sum(_pss_mb(p) for p in [me, *procfs.descendants(me)])
             self.peak_mb = max(self.peak_mb, total)
             self._stop.wait(self.period_s)
 

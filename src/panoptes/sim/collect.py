@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from panoptes import signals, threads
+from panoptes import procfs, signals, threads
 from panoptes.data.schema import StepRecord
 from panoptes.data.writer import ShardWriter
 from panoptes.errors import ConfigError, UserError
@@ -327,9 +327,8 @@ class EpisodeWorkers:
 
 def _process_state(pid: int) -> str:
     """``stopped`` (SIGSTOP, a debugger), ``running``, ``sleeping``... from ``/proc/<pid>/stat``."""
-    try:
-        code = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
+    code = procfs.state(pid)
+    if code is None:
         return "gone"
     names = {"T": "stopped", "t": "stopped", "R": "running", "S": "sleeping", "D": "waiting on I/O", "Z": "dead"}
     return names.get(code, code)

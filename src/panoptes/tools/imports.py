@@ -24,7 +24,19 @@ PACKAGE = "panoptes"
 
 # Bottom first. A room not listed here is reported as unplaced (add it where it belongs).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("__version__", "errors", "signals", "threads", "progress", "processes", "cpu", "interfaces", "keys", "locks"),
+    (
+        "__version__",
+        "errors",
+        "signals",
+        "threads",
+        "progress",
+        "processes",
+        "procfs",
+        "cpu",
+        "interfaces",
+        "keys",
+        "locks",
+    ),
     ("registry", "catalogue", "config", "tools"),
     ("robot", "observations"),
     ("data",),

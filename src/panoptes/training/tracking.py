@@ -21,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from panoptes import procfs
 from panoptes.errors import BusyError
 
 log = logging.getLogger(__name__)
@@ -93,10 +94,9 @@ def _ensure_experiment(client, name: str | None, artifact_location: str | None, 
 def process_start(pid: int) -> str | None:
     """The kernel's start time of ``pid`` (clock ticks since boot), or None when it does not exist."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+        return procfs.stat_fields(pid)[procfs.STARTTIME]
+    except (OSError, ValueError):
         return None
-    return stat.rsplit(")", 1)[1].split()[19]
 
 
 def owner_tags(pid: int | None = None) -> dict[str, str]:
