@@ -1,5 +1,10 @@
 """``panoptes report``: MLflow evaluation runs -> Markdown table (mean and t interval) + PNG."""
 
+import json
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 from scipy import stats
 
@@ -56,3 +61,20 @@ def test_a_rerun_of_the_same_training_seed_replaces_the_older_evaluation(tmp_pat
     assert sorted(r.train_seed for r in runs) == ["0", "0", "1"]
     c = table(runs)[("sweep", "whole-body", "nominal")]
     assert c.n == 2 and np.isclose(c.mean, 0.5)
+
+
+def test_evaluations_that_log_to_a_new_store_at_once_all_land(tmp_path):
+    # each process creates the tables and the experiment only under open_store's lock
+    code = textwrap.dedent(
+        """
+        import json, sys
+        from panoptes.sim.evaluate import log_to_mlflow
+        log_to_mlflow(json.loads(sys.argv[2]), sys.argv[1], "race")
+        """
+    )
+    uri = f"sqlite:///{tmp_path}/new/mlflow.db"
+    results = [json.dumps(fake_result("whole-body", "nominal", 0.5, seed)) for seed in range(3)]
+    procs = [subprocess.Popen([sys.executable, "-c", code, uri, r], stderr=subprocess.PIPE, text=True) for r in results]
+    errors = [p.communicate(timeout=180)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], errors
+    assert sorted(r.seed for r in read_runs(uri, "race")) == ["0", "1", "2"]

@@ -458,13 +458,14 @@ def log_to_mlflow(result: dict[str, Any], uri: str, experiment: str, artifacts: 
     import mlflow
 
     from panoptes.training.fit import artifact_location
-    from panoptes.training.tracking import open_store
+    from panoptes.training.tracking import open_store, retry_locked
 
-    open_store(uri, experiment, artifact_location(uri))  # tables and experiment made once, under a lock
+    # the tables and the experiment (artifacts beside the store, not in the cwd) are made once, under
+    # open_store's lock; the run then names the experiment by id, so nothing here creates it again
+    client = open_store(uri, experiment, artifact_location(uri))
+    found = retry_locked(lambda: client.get_experiment_by_name(experiment), f"the MLflow store {uri}")
     mlflow.set_tracking_uri(uri)
-    if mlflow.get_experiment_by_name(experiment) is None:  # artifacts beside the store, not in the cwd
-        mlflow.create_experiment(experiment, artifact_location=artifact_location(uri))
-    mlflow.set_experiment(experiment)
+    mlflow.set_experiment(experiment_id=found.experiment_id)
     name = f"eval/{result['task']}/{result['scenario']}/{result['variant']}"
     with mlflow.start_run(run_name=name) as run:
         mlflow.set_tags({"panoptes.kind": "eval", "task": result["task"], "scenario": result["scenario"],
