@@ -120,3 +120,12 @@ def test_rig_reports_no_frame_before_the_first_one():
     stats = rig.stats()[0]
     assert stats.deliveries == 1 and stats.invalid_deliveries == 1 and stats.last_problem is FrameProblem.NO_FRAME
     assert np.isnan(stats.age_p50_s)
+
+
+def test_every_camera_source_kind_has_a_registered_source():
+    from panoptes_hw.cameras.config import CameraSourceKind
+    from panoptes_hw.cameras.sources import camera_sources
+    from panoptes_hw.twin.cameras import open_twin_camera
+
+    assert camera_sources.names() == sorted(k.value for k in CameraSourceKind)
+    assert camera_sources.get("twin") is open_twin_camera  # the twin adds its own

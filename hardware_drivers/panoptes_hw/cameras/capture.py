@@ -20,6 +20,7 @@ import numpy as np
 from panoptes import procfs
 from panoptes_hw.cameras.config import CameraConfig, CameraSourceKind
 from panoptes_hw.cameras.shm import FLAG_BLACK, FLAG_DARK, FrameStore
+from panoptes_hw.cameras.sources import SourceFactory, camera_sources
 
 BLACK_MEAN = 8.0  # frames whose mean (sampled) is below this count as black in the statistics
 EXIT_OPEN_FAILED = 3
@@ -47,6 +48,7 @@ class CaptureSpec:
     max_consecutive_failures: int
     owner_pid: int  # the rig's process: when it is gone, so is this one
     open_errors: SimpleQueue  # (slot index, why the source did not open), read by the rig
+    open_source: SourceFactory  # the camera's entry in camera_sources, looked up by the rig
 
 
 class V4LSource:
@@ -121,15 +123,8 @@ def process_alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-def open_source(cam: CameraConfig, index: int, life: int):
-    if cam.source is CameraSourceKind.FAKE:
-        from panoptes_hw.cameras.fake import FakeSource
-
-        return FakeSource(cam, index, life)
-    if cam.source is CameraSourceKind.TWIN:
-        from panoptes_hw.twin.cameras import TwinCameraSource
-
-        return TwinCameraSource(cam)
+@camera_sources.register(CameraSourceKind.V4L.value)
+def open_v4l(cam: CameraConfig, index: int, life: int) -> V4LSource:
     return V4LSource(cam)
 
 
@@ -145,7 +140,7 @@ def capture_main(spec: CaptureSpec) -> None:
     slot.set("status", CaptureStatus.OPENING)
     slot.set("heartbeat", time.monotonic())
     try:
-        source = open_source(cam, spec.index, spec.life)
+        source = spec.open_source(cam, spec.index, spec.life)
     except Exception as e:
         slot.set("status", CaptureStatus.OPEN_FAILED)
         # SimpleQueue writes to its pipe before put() returns, so the reason survives os._exit

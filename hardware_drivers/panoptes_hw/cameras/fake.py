@@ -13,11 +13,13 @@ import time
 
 import numpy as np
 
-from panoptes_hw.cameras.config import CameraConfig, FakePattern
+from panoptes_hw.cameras.config import CameraConfig, CameraSourceKind, FakePattern
+from panoptes_hw.cameras.sources import camera_sources
 
 DIE_EXIT_CODE = 70  # what a fake camera's process exits with when it "dies"
 
 
+@camera_sources.register(CameraSourceKind.FAKE.value)
 class FakeSource:
     """Yields BGR frames (as OpenCV does) at the configured rate."""
 

@@ -27,6 +27,7 @@ from panoptes.interfaces import Frame
 from panoptes_hw.cameras.capture import EXIT_OPEN_FAILED, CaptureSpec, CaptureStatus, capture_main
 from panoptes_hw.cameras.config import CameraRigConfig, CameraSourceKind, StartMethod
 from panoptes_hw.cameras.shm import FLAG_DARK, FrameStore, TornRead
+from panoptes_hw.cameras.sources import camera_sources
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +98,7 @@ class CameraRig:
         self._restarts = [0] * n
         self._restart_at = [0.0] * n
         self._last_exit: list[int | None] = [None] * n
+        self._open = []  # each camera's source factory (camera_sources), looked up in connect()
         self._open_errors = None  # the capture processes' SimpleQueue of (slot, why it did not open)
         self._open_error: list[str | None] = [None] * n  # the latest reason per camera
         self._deliveries = [0] * n
@@ -134,6 +136,7 @@ class CameraRig:
 
     def connect(self, wait: bool = True) -> None:
         self.check_devices()
+        self._open = [camera_sources.get(c.source.value) for c in self._cams]
         self._store = FrameStore([c.output_shape for c in self._cams])
         method = self.config.start_method
         self._ctx = mp.get_context(method.value)
@@ -225,6 +228,7 @@ class CameraRig:
             max_consecutive_failures=self.config.max_consecutive_failures,
             owner_pid=os.getpid(),
             open_errors=self._open_errors,
+            open_source=self._open[k],
         )
         p = self._ctx.Process(target=capture_main, args=(spec,), name=f"capture-{self._cams[k].name}", daemon=True)
         p.start()

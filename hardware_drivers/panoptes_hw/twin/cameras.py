@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from panoptes_hw.cameras.config import CameraSourceKind
 from panoptes_hw.cameras.shm import FrameStore
+from panoptes_hw.cameras.sources import camera_sources
 
 STALLED_UNTIL = "last_attempt"  # slot header fields the twin uses for its fault flags
 DEAD = "stop"
@@ -72,7 +74,7 @@ class TwinCameraControl:
 
 
 class TwinCameraSource:
-    """The capture process's side (``open_source`` for ``source: twin``): BGR frames, blocking
+    """The capture process's side (the camera source ``twin``): BGR frames, blocking
     until the twin renders the next one, like a V4L read."""
 
     def __init__(self, cam) -> None:
@@ -129,3 +131,8 @@ class TwinCameraSource:
 
     def close(self) -> None:
         self.store.close()
+
+
+@camera_sources.register(CameraSourceKind.TWIN.value)
+def open_twin_camera(cam, index: int, life: int) -> TwinCameraSource:
+    return TwinCameraSource(cam)
