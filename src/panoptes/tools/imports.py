@@ -1,19 +1,23 @@
-"""``python -m panoptes.tools.imports``: the import graph between panoptes' rooms.
+"""``python -m panoptes.tools.imports``: the import graph between the rooms of panoptes and panoptes_hw.
 
-A room is a sub-package (``data``, ``policy``, ...) or a top-level module (``config``, ``catalogue``).
+A room is a sub-package (``data``, ``policy``, ...) or a top-level module (``config``, ``catalogue``);
+the hardware package's rooms are named with their package (``panoptes_hw.cameras``).
 The source is parsed, not imported, so the command runs without torch or MuJoCo and sees imports inside
 functions too (marked *lazy*: they still bind the rooms together, they only defer the cost).
 
 ``LAYERS`` is the intended order of the house, bottom first; an import from a room into a room of a
 higher layer is *upward* and is flagged, as is every cycle between rooms (and between the sub-packages
 and modules one level into a room, such as ``sim.tasks`` and ``sim.experts``). Rooms in one layer may import
-each other as long as no cycle forms. Exit status 1 when something is flagged (``--no-fail``: always 0).
+each other as long as no cycle forms. ``HW_ROOMS`` places each room of ``panoptes_hw`` in one of those
+layers: it imports the panoptes types it needs and nothing of ours above them. panoptes itself never
+imports ``panoptes_hw``. Exit status 1 when something is flagged (``--no-fail``: always 0).
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import importlib.util
 import json
 import sys
 from collections import defaultdict
@@ -21,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 PACKAGE = "panoptes"
+HW_PACKAGE = "panoptes_hw"  # hardware_drivers/: drivers that import panoptes, never imported by it
+PACKAGES = (PACKAGE, HW_PACKAGE)
 
 # Bottom first. A room not listed here is reported as unplaced (add it where it belongs).
 LAYERS: tuple[tuple[str, ...], ...] = (
@@ -50,6 +56,26 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("interop", "report", "bench", "gym", "stages", "matrix", "ablations", "demo", "cli"),
 )
 
+# Each room of panoptes_hw -> the panoptes room whose layer it sits in (it may import that layer and
+# the ones below it, of either package, as long as no cycle forms).
+HW_ROOMS: dict[str, str] = {
+    "deps": "errors",  # which extra to install
+    "clock": "errors",
+    "interrupts": "signals",
+    "cameras": "registry",  # capture processes, shared memory, the camera-source registry
+    "dynamixel": "robot",  # the robot's joint names and limits
+    "emulator": "robot",
+    "config": "robot",
+    "robot": "robot",
+    "episodes": "data",  # recorded episodes are panoptes shards
+    "teleop": "data",
+    "terminal": "data",
+    "rollout": "runtime",  # a policy rollout on the real robot
+    "twin": "sim",  # the simulated task behind the hardware interfaces
+    "bench": "bench",
+    "cli": "cli",  # `panoptes hw ...`, sharing the serve command's arguments
+}
+
 
 @dataclass(frozen=True)
 class Edge:
@@ -65,12 +91,20 @@ class Edge:
 def unit_of(module: str) -> str:
     """A room's sub-package or module one level down (``sim.tasks``, ``data.features``): the grain of the
     second cycle check, which catches pairs such as tasks <-> experts inside one room."""
-    return ".".join(module.split(".")[1:3]) or module
+    parts = module.split(".")
+    unit = ".".join(parts[1:3]) or module
+    return f"{HW_PACKAGE}.{unit}" if parts[0] == HW_PACKAGE and len(parts) > 1 else unit
 
 
 def room_of(module: str) -> str:
     parts = module.split(".")
+    if parts[0] == HW_PACKAGE:
+        return f"{HW_PACKAGE}.{parts[1]}" if len(parts) > 1 else HW_PACKAGE
     return parts[1] if len(parts) > 1 else parts[0]
+
+
+def ours(module: str) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in PACKAGES)
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -102,12 +136,12 @@ def imports_of(path: Path, root: Path) -> list[Edge]:
             elif isinstance(child, ast.ImportFrom):
                 base = resolve_relative(module, path.name == "__init__.py", child) if child.level else child.module
                 # ``from panoptes import catalogue`` imports the room ``catalogue``, not the package
-                targets = [f"{base}.{a.name}" for a in child.names] if base == PACKAGE else [base or ""]
+                targets = [f"{base}.{a.name}" for a in child.names] if base in PACKAGES else [base or ""]
             elif is_dynamic_import(child):  # importlib.import_module("panoptes..."): a lazy import all the same
                 targets = [child.args[0].value]
                 inner = True
             for target in targets:
-                if target == PACKAGE or target.startswith(PACKAGE + "."):
+                if ours(target):
                     edges.append(Edge(module, target, lazy))
             visit(child, inner)
 
@@ -128,7 +162,17 @@ def collect(root: Path) -> list[Edge]:
 
 
 def layer_index() -> dict[str, int]:
-    return {room: i for i, rooms in enumerate(LAYERS) for room in rooms}
+    index = {room: i for i, rooms in enumerate(LAYERS) for room in rooms}
+    return index | {f"{HW_PACKAGE}.{room}": index[beside] for room, beside in HW_ROOMS.items()}
+
+
+def default_roots() -> list[Path]:
+    """The panoptes package and, where it is found (a checkout, or installed), panoptes_hw."""
+    roots = [Path(__file__).resolve().parents[1]]
+    spec = importlib.util.find_spec(HW_PACKAGE)  # finds the package without importing it
+    if spec is not None and spec.origin:
+        roots.append(Path(spec.origin).parent)
+    return roots
 
 
 def room_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -166,8 +210,10 @@ def room_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def analyse(root: Path) -> dict:
-    edges = [e for e in collect(root) if e.rooms[0] != e.rooms[1] and e.rooms[0] != PACKAGE]
+def analyse(*roots: Path) -> dict:
+    """The report over the packages at ``roots`` (each a package folder: panoptes, panoptes_hw)."""
+    every = [e for root in roots for e in collect(root)]
+    edges = [e for e in every if e.rooms[0] != e.rooms[1] and e.rooms[0] not in PACKAGES]
     layers = layer_index()
     graph: dict[str, set[str]] = defaultdict(set)
     counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])  # (module-level, lazy)
@@ -180,36 +226,51 @@ def analyse(root: Path) -> dict:
             upward.append(e)
     rooms = sorted({r for e in edges for r in e.rooms})
     units: dict[str, set[str]] = defaultdict(set)
-    for e in collect(root):
+    for e in every:
         a, b = unit_of(e.source), unit_of(e.target)
         if a != b and not b.startswith(a + ".") and not a.startswith(b + "."):
             units[a].add(b)
     return {
         "edges": {f"{a} -> {b}": {"module_level": c[0], "lazy": c[1]} for (a, b), c in sorted(counts.items())},
         "upward": [f"{e.source} -> {e.target}{' (lazy)' if e.lazy else ''}" for e in upward],
+        "core_imports_hw": [  # the library never imports the drivers
+            f"{e.source} -> {e.target}{' (lazy)' if e.lazy else ''}"
+            for e in every
+            if room_of(e.source).split(".")[0] != HW_PACKAGE and e.target.split(".")[0] == HW_PACKAGE
+        ],
         "cycles": room_cycles(graph),
         "module_cycles": room_cycles(units),
         "unplaced": [r for r in rooms if r not in layers],
         "layers": [list(rooms) for rooms in LAYERS],
+        "hw_rooms": {f"{HW_PACKAGE}.{room}": beside for room, beside in HW_ROOMS.items()},
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m panoptes.tools.imports", description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1], help="the panoptes package")
+    parser.add_argument(
+        "--root",
+        type=Path,
+        action="append",
+        help="a package folder to analyse (repeat it; default: panoptes and, where found, panoptes_hw)",
+    )
     parser.add_argument("--json", action="store_true", help="machine-readable output")
     parser.add_argument("--no-fail", action="store_true", help="exit 0 even when something is flagged")
     args = parser.parse_args(argv)
-    report = analyse(args.root)
+    report = analyse(*(args.root or default_roots()))
     if args.json:
         print(json.dumps(report, indent=1))
     else:
         print("layers, bottom first: " + " | ".join(", ".join(r) for r in report["layers"]))
+        print(
+            "panoptes_hw rooms, each in the layer of: " + ", ".join(f"{r} ({b})" for r, b in report["hw_rooms"].items())
+        )
         print("room -> room: module-level imports (+ lazy ones inside functions)")
         for edge, c in report["edges"].items():
             print(f"  {edge}: {c['module_level']}" + (f" (+{c['lazy']} lazy)" if c["lazy"] else ""))
         for key, title in (
             ("upward", "upward imports"),
+            ("core_imports_hw", "panoptes imports of panoptes_hw"),
             ("cycles", "cycles between rooms"),
             ("module_cycles", "cycles one level into the rooms (e.g. sim.tasks <-> sim.experts)"),
             ("unplaced", "unplaced rooms"),
@@ -218,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{title}: {len(items)}")
             for item in items:
                 print("  " + (" <-> ".join(item) if isinstance(item, list) else item))
-    flagged = report["upward"] or report["cycles"] or report["module_cycles"] or report["unplaced"]
+    flagged = any(report[k] for k in ("upward", "core_imports_hw", "cycles", "module_cycles", "unplaced"))
     return 0 if args.no_fail or not flagged else 1
 
 
