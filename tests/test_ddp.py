@@ -168,3 +168,10 @@ def test_one_run_folder_for_all_ranks(tmp_path, monkeypatch):
     other, owner = resolve_run_dir(cfg)  # a rank started without the folder: it makes none
     assert not owner and not other.exists()
     assert sorted(p.name for p in (tmp_path / cfg.name).iterdir()) == [run_dir.name]
+    # a run being continued is named by the caller, whatever the environment says, and exported for
+    # the ranks this process launches
+    monkeypatch.delenv("LOCAL_RANK")
+    monkeypatch.setenv(RUN_DIR_ENV, str(tmp_path / "elsewhere"))
+    resumed = tmp_path / cfg.name / ".." / cfg.name / run_dir.name
+    assert resolve_run_dir(cfg, resumed) == (run_dir.resolve(), True)
+    assert os.environ[RUN_DIR_ENV] == str(run_dir.resolve()) and not (tmp_path / "elsewhere").exists()

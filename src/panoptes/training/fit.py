@@ -65,12 +65,21 @@ def launch_rank() -> int:
     return local if node == 0 else node * int(os.environ.get("LOCAL_WORLD_SIZE") or 1) + local
 
 
-def resolve_run_dir(cfg: ExperimentConfig) -> tuple[Path, bool]:
-    """-> (the run folder, whether this process owns it). One folder per run, not one per rank: rank 0
-    creates it and exports ``PANOPTES_RUN_DIR``, which the processes Lightning's DDP launcher starts
-    inherit. Set the variable yourself when a scheduler (torchrun, SLURM, several nodes) starts the ranks."""
-    given = os.environ.get(RUN_DIR_ENV)
+def resolve_run_dir(cfg: ExperimentConfig, resume: Path | None = None) -> tuple[Path, bool]:
+    """-> (the run folder, whether this process owns it): ``resume`` (a run being continued), else the
+    folder ``PANOPTES_RUN_DIR`` names, else (rank 0) a new one. One folder per run, not one per rank:
+    rank 0 exports it in ``PANOPTES_RUN_DIR``, which the processes Lightning's DDP launcher starts
+    inherit. Set the variable yourself when a scheduler (torchrun, SLURM, several nodes) starts the ranks.
+
+    The variable stays the way to the other ranks: Lightning's launcher starts them by running this
+    script again (same arguments, this process's environment), so rank 0's new folder, made after the
+    arguments were read, reaches them only through the environment."""
     owner = launch_rank() == 0
+    if resume is not None:
+        run_dir = resume.resolve()
+        os.environ[RUN_DIR_ENV] = str(run_dir)  # for the ranks this process will launch
+        return run_dir, owner
+    given = os.environ.get(RUN_DIR_ENV)
     if given:
         run_dir = Path(given)
         if owner:
@@ -79,7 +88,7 @@ def resolve_run_dir(cfg: ExperimentConfig) -> tuple[Path, bool]:
     if not owner:  # started without rank 0's folder: do not make a second one, write nothing
         return Path(cfg.output_dir) / cfg.name / f"rank{launch_rank()}-unset-{RUN_DIR_ENV}", False
     run_dir = make_run_dir(cfg)
-    os.environ[RUN_DIR_ENV] = str(run_dir.resolve())
+    os.environ[RUN_DIR_ENV] = str(run_dir.resolve())  # for the ranks this process will launch
     return run_dir, True
 
 
@@ -144,10 +153,8 @@ def train(
         if launch_rank() == 0:  # before its checkpoint is chosen, its config rewritten or MLflow reopened
             lock = lock_run_dir(resume)
     try:
-        if resume:
-            os.environ[RUN_DIR_ENV] = str(resume.resolve())
         resume_from = resuming.resume_point(resume) if resume else None
-        run_dir, owner = resolve_run_dir(cfg)
+        run_dir, owner = resolve_run_dir(cfg, resume or None)
         if owner and lock is None:
             lock = lock_run_dir(run_dir)  # held for the whole fit: a --resume of this run meanwhile is refused
         return _train(cfg, robot, run_dir, owner, resume_from, tags=tags, callbacks=callbacks)
