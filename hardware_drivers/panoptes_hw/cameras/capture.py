@@ -13,11 +13,14 @@ import os
 import time
 from dataclasses import dataclass
 from enum import IntEnum
+from multiprocessing.queues import SimpleQueue
 
 import numpy as np
 
+from panoptes import procfs
 from panoptes_hw.cameras.config import CameraConfig, CameraSourceKind
 from panoptes_hw.cameras.shm import FLAG_BLACK, FLAG_DARK, FrameStore
+from panoptes_hw.cameras.sources import SourceFactory, camera_sources
 
 BLACK_MEAN = 8.0  # frames whose mean (sampled) is below this count as black in the statistics
 EXIT_OPEN_FAILED = 3
@@ -44,6 +47,8 @@ class CaptureSpec:
     life: int  # how many times this camera's process was started before
     max_consecutive_failures: int
     owner_pid: int  # the rig's process: when it is gone, so is this one
+    open_errors: SimpleQueue  # (slot index, why the source did not open), read by the rig
+    open_source: SourceFactory  # the camera's entry in camera_sources, looked up by the rig
 
 
 class V4LSource:
@@ -106,8 +111,7 @@ class FrameTransform:
 def process_alive(pid: int) -> bool:
     """True while ``pid`` runs; a zombie (killed, not yet reaped) counts as gone."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
+        state = procfs.stat_fields(pid)[procfs.STATE]
     except FileNotFoundError:
         return False
     except OSError:  # no /proc: fall back to signal 0
@@ -119,15 +123,8 @@ def process_alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-def open_source(cam: CameraConfig, index: int, life: int):
-    if cam.source is CameraSourceKind.FAKE:
-        from panoptes_hw.cameras.fake import FakeSource
-
-        return FakeSource(cam, index, life)
-    if cam.source is CameraSourceKind.TWIN:
-        from panoptes_hw.twin.cameras import TwinCameraSource
-
-        return TwinCameraSource(cam)
+@camera_sources.register(CameraSourceKind.V4L.value)
+def open_v4l(cam: CameraConfig, index: int, life: int) -> V4LSource:
     return V4LSource(cam)
 
 
@@ -143,9 +140,11 @@ def capture_main(spec: CaptureSpec) -> None:
     slot.set("status", CaptureStatus.OPENING)
     slot.set("heartbeat", time.monotonic())
     try:
-        source = open_source(cam, spec.index, spec.life)
-    except Exception:
+        source = spec.open_source(cam, spec.index, spec.life)
+    except Exception as e:
         slot.set("status", CaptureStatus.OPEN_FAILED)
+        # SimpleQueue writes to its pipe before put() returns, so the reason survives os._exit
+        spec.open_errors.put((spec.index, f"{type(e).__name__}: {e}"))
         os._exit(EXIT_OPEN_FAILED)
     transform = FrameTransform(cam)
     failures = 0
