@@ -330,7 +330,7 @@ def _process_state(pid: int) -> str:
     code = procfs.state(pid)
     if code is None:
         return "gone"
-    names = {"T": "stopped", "t": "stopped", "R": "running", "S": "sleeping", "D": "waiting on I/O", "Z": "dead"}  # not a key: /proc process states
+    names = dict(T="stopped", t="stopped", R="running", S="sleeping", D="waiting on I/O", Z="dead")  # /proc states
     return names.get(code, code)
 
 
