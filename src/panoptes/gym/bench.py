@@ -35,6 +35,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--collect-episodes", type=int, default=2, help="episodes sim collect writes")
     p.add_argument("--episode-seconds", type=float, default=5.0, help="simulated seconds per collected episode")
     p.add_argument("--skip", default="", help="comma-separated figures to skip: single, async-2, collect")
+    p.add_argument("--record", nargs="?", const="docs/results/bench.jsonl", default=None, metavar="FILE.jsonl",
+                   help="append this run's figures as result records (default file docs/results/bench.jsonl); "
+                        "then run `make results`")  # fmt: skip
     args = p.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.collect_episodes < 1 or not args.episode_seconds > 0:
         p.error("--steps, --repeats and --collect-episodes must be >= 1 and --episode-seconds > 0")
@@ -135,11 +138,24 @@ def main(argv: list[str] | None = None) -> int:
         known = ", ".join(panoptes.gym.ENVIRONMENTS)
         print(f"unknown environment {args.env!r}; choose one of: {known}", file=sys.stderr)
         return 2
-    figures = {"single": single, "async-2": vectorised, "collect": collection}
-    for name, run in figures.items():
-        if name not in skip:
-            log(f"gym: {name}, {args.repeats} x {args.steps} steps, {args.env} at {args.size}x{args.size}")
-            run(args)
+    from panoptes.bench import common, records
+
+    quiet = records.others_cores() < records.QUIET_OTHERS_CORES if args.record else None  # before we start
+    common.EMITTED = [] if args.record else None
+    try:
+        figures = {"single": single, "async-2": vectorised, "collect": collection}
+        for name, run in figures.items():
+            if name not in skip:
+                log(f"gym: {name}, {args.repeats} x {args.steps} steps, {args.env} at {args.size}x{args.size}")
+                run(args)
+        if args.record:
+            argv_shown = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--record")]
+            argv_shown = [a for a in argv_shown if a != args.record]
+            command = " ".join(["python -m panoptes.gym.bench", *argv_shown])
+            recs = records.from_run(common.EMITTED, command=command, commit=records.git_commit(), quiet=quiet)
+            log(f"{records.append(args.record, recs)} record(s) appended to {args.record} (quiet machine: {quiet})")
+    finally:
+        common.EMITTED = None
     return 0
 
 
