@@ -360,3 +360,15 @@ def test_a_truncated_resume_point_falls_back_to_the_intact_last_checkpoint(place
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"{resume_ckpt} is truncated or damaged" in r.stderr, r.stderr[-3000:]
     assert "resuming from the intact last.ckpt instead" in r.stderr
+
+
+def test_a_refused_resume_keeps_the_runs_own_settings(place):
+    """``--resume RUN policy.d_model=64`` is refused at the checkpoint; the run's config.yaml is as it
+    was, so the same run resumes afterwards without the override."""
+    run = trained_run(place)
+    before = (run / "config.yaml").read_text()
+    refused = cli("train", "--resume", str(run), "policy.d_model=64", "policy.image_dim=16", cwd=place["root"])
+    assert refused.returncode == 2, refused.stderr[-3000:]
+    assert (run / "config.yaml").read_text() == before
+    again = cli("train", "--resume", str(run), cwd=place["root"])
+    assert again.returncode == 0, again.stderr[-3000:]

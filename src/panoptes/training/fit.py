@@ -199,6 +199,9 @@ def _train(
     from panoptes.training.system import PolicySystem
 
     resume = resume_from is not None
+    config_file = run_dir / "config.yaml"
+    # a resume refused before its checkpoint loads (other shapes) must leave the run's own settings
+    previous = config_file.read_text() if owner and resume and config_file.is_file() else None
     if owner:
         with on_path(run_dir, "write config.yaml in"):
             (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
@@ -256,6 +259,8 @@ def _train(
             with threads.hold():  # the closed-loop evaluation between epochs keeps the trainer's threads
                 trainer.fit(system, datamodule=datamodule, ckpt_path=resume_from)
     except BaseException as e:
+        if previous is not None and trainer.global_step == 0:  # nothing was restored or trained
+            config_file.write_text(previous)
         stop = signals.pending() or getattr(e, "signum", None)
         if logger:
             why = f"{signals.signal_name(stop)}" if stop else f"{type(e).__name__}: {e}"
