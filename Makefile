@@ -65,11 +65,11 @@ test-browser: $(STAMP) browser-deps ## Open the HTML report in headless Chromium
 
 .PHONY: demo
 demo: $(STAMP) ## The main job: collect sim demos, train the cpu experiment, evaluate, report
-	$(PY) -m panoptes.demo
+	$(PY) -m panoptes.lab.demo
 
 .PHONY: ablations
 ablations: $(STAMP) ## The paper's variants x 3 seeds, trained + evaluated (Ray; RAY_ADDRESS= a cluster), then the report
-	$(PY) -m panoptes.ablations --task $(TASK) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) \
+	$(PY) -m panoptes.lab.ablations --task $(TASK) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(SIM_TASK),--sim-task $(SIM_TASK)) \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(ENGINE),--engine $(ENGINE)) \
 	  $(if $(PARALLEL),--parallel $(PARALLEL)) $(if $(MLFLOW_URI),--mlflow-uri $(MLFLOW_URI)) $(ABLATION_ARGS)
 	$(PANOPTES) report $(if $(MLFLOW_URI),--mlflow-uri $(MLFLOW_URI)) --html outputs/report/report.html

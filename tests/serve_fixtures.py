@@ -12,8 +12,8 @@ def tiny_checkpoint(path: Path) -> Path:
     """A random-init whole-body policy on the neck cameras (tiny CNN, one decoder layer, 2 DDIM steps)."""
     import torch
 
-    from panoptes.bench.workloads import stand_in_stats
     from panoptes.config import experiment_from_dict
+    from panoptes.lab.bench.workloads import stand_in_stats
     from panoptes.policy.model import WholeBodyPolicy
     from panoptes.robot import get_robot
     from panoptes.training.checkpoint import save_checkpoint

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from panoptes.ablations import parse_args, plan
+from panoptes.lab.ablations import parse_args, plan
 from panoptes.sim.backend import import_mujoco
 from panoptes.sim.env import SimConfig, SimRobot
 from panoptes.sim.tasks import get_task

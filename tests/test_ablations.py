@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import mlflow
 
-from panoptes import ablations
+from panoptes.lab import ablations
 from panoptes.report.ledger import Ledger, write_ledger_report
 from panoptes.report.render import write_report
 

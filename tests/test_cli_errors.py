@@ -165,7 +165,7 @@ def test_hardware_faults_are_user_errors():
     assert all(issubclass(c, UserError) for c in (DynamixelError, CameraDeviceMissing, CameraStartError))
     e = CommunicationError("no reply from servo 3 on /dev/ttyUSB0", servo_ids=(3,), result=-3001, attempts=3)
     assert str(e) == "no reply from servo 3 on /dev/ttyUSB0" and e.attempts == 3
-    code = __import__("panoptes.cli.main", fromlist=["run_guarded"]).run_guarded(lambda: (_ for _ in ()).throw(e))
+    code = __import__("panoptes.guard", fromlist=["run_guarded"]).run_guarded(lambda: (_ for _ in ()).throw(e))
     assert code == 2
 
 

@@ -22,7 +22,7 @@ def record(variant, seed, scores, *, first_seed=100_000, scenario="nominal"):
         "seed": seed, "protocol": PROTOCOL, "training": training,
         "machine": {"cpu": "Test CPU", "amx_bf16": False, "cores": 2, "threads": 2, "feature_precision": "fp32",
                     "eval_precision": "fp32", "torch": "2.x"},
-        "git": {"commit": "a" * 40, "dirty": False}, "command": "python -m panoptes.ablations",
+        "git": {"commit": "a" * 40, "dirty": False}, "command": "python -m panoptes.lab.ablations",
         "demonstrations": {"task": "sweep", "count": 64, "seeds": list(range(64)), "trajectory_sha256": "b" * 64},
         "evaluations": {scenario: {"episodes": [{"seed": first_seed + k, "score": s} for k, s in enumerate(scores)]}},
         "date": "2026-12-18T00:00:00Z",
@@ -70,7 +70,7 @@ def test_a_ledger_of_another_protocol_is_refused_naming_what_differs(tmp_path):
 
 
 def test_the_budget_is_the_smallest_within_one_standard_error_of_the_best():
-    from panoptes.ablations import choose_budget
+    from panoptes.lab.ablations import choose_budget
 
     def point(step, scores):
         return {"step": step, "episodes": {"nominal": [{"seed": k, "score": s} for k, s in enumerate(scores)]}}

@@ -7,8 +7,8 @@ import mlflow
 import pytest
 from tests.test_ablations import TINY_PROFILE
 
-from panoptes import ablations
-from panoptes.matrix import LocalEngine, RayEngine, make_engine
+from panoptes.lab import ablations
+from panoptes.lab.matrix import LocalEngine, RayEngine, make_engine
 
 
 def test_engine_choices_and_their_errors(monkeypatch):

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from panoptes.bench import records
-from panoptes.bench.records import Machine, Record
+from panoptes.lab.bench import records
+from panoptes.lab.bench.records import Machine, Record
 
 ROOT = Path(__file__).resolve().parents[1]
 UNITS = r"(?:steps/s|samples/s|images/s|frames/s|episodes/min|GFLOP/s|min|ms|GB|MB|h|s|%|x|×|rad)"

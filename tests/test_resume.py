@@ -46,7 +46,7 @@ SCRIPT = textwrap.dedent(
     import torch
     torch.set_num_threads(2)
     from lightning.pytorch.callbacks import Callback
-    from panoptes.cli.main import run_guarded
+    from panoptes.guard import run_guarded
     from panoptes.config import load_experiment
     from panoptes.training.fit import train
 
@@ -208,7 +208,7 @@ PAUSED = textwrap.dedent(
     import torch
     torch.set_num_threads(1)
     from lightning.pytorch.callbacks import Callback
-    from panoptes.cli.main import run_guarded
+    from panoptes.guard import run_guarded
     from panoptes.config import load_experiment
     from panoptes.training.fit import train
 

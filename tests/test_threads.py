@@ -12,7 +12,7 @@ import time
 import pytest
 
 from panoptes import procfs, threads
-from panoptes.bench.common import busy_processes
+from panoptes.lab.bench.common import busy_processes
 
 SRC = os.path.dirname(os.path.dirname(threads.__file__))
 

@@ -20,25 +20,25 @@ CPU = "experiments/sweep/cpu.yaml"
 
 # name -> (module, help, default experiment, default repeats)
 BENCHES = {
-    "inference": ("panoptes.bench.inference", "raw frames to an action chunk: engine vs naive path", PAPER, 5),
+    "inference": ("panoptes.lab.bench.inference", "raw frames to an action chunk: engine vs naive path", PAPER, 5),
     "train": (
-        "panoptes.bench.train",
+        "panoptes.lab.bench.train",
         "training samples/s and peak memory, with and without the feature cache",
         PAPER,
         3,
     ),
-    "data": ("panoptes.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
-    "sim": ("panoptes.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
-    "fk": ("panoptes.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
-    "precision": ("panoptes.bench.precision", "bf16 against fp32 actions of the inference engine", PAPER, 3),
+    "data": ("panoptes.lab.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
+    "sim": ("panoptes.lab.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
+    "fk": ("panoptes.lab.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
+    "precision": ("panoptes.lab.bench.precision", "bf16 against fp32 actions of the inference engine", PAPER, 3),
     "serve": (
-        "panoptes.bench.serve",
+        "panoptes.lab.bench.serve",
         "a chunk through `panoptes serve` on the loopback against local; JPEG encoding and request bytes",
         CPU,
         20,
     ),
     "contention": (
-        "panoptes.bench.contention",
+        "panoptes.lab.bench.contention",
         "training, cache build, chunk and collection with a core busy, against without, same command",
         CPU,
         2,
@@ -109,7 +109,7 @@ def _common(p: argparse.ArgumentParser, experiment: str, repeats: int) -> None:
 
 def _runner(module: str):
     def run(args: argparse.Namespace) -> int:
-        from panoptes.bench import common
+        from panoptes.lab.bench import common
 
         if args.repeats < 1:
             raise ConfigError(f"--repeats must be >= 1, got {args.repeats}")
@@ -141,7 +141,7 @@ def _runner(module: str):
 
 def _quiet_now() -> bool:
     """Whether other processes leave this machine's CPUs alone now (``records.QUIET_OTHERS_CORES``)."""
-    from panoptes.bench import records
+    from panoptes.lab.bench import records
 
     return records.others_cores() < records.QUIET_OTHERS_CORES
 
@@ -157,8 +157,8 @@ def _command() -> str:
 
 
 def _append_records(path: str, figures: list[dict], quiet: bool | None) -> None:
-    from panoptes.bench import records
-    from panoptes.bench.common import log
+    from panoptes.lab.bench import records
+    from panoptes.lab.bench.common import log
 
     commit, command = records.git_commit(), _command()
     recs = records.from_run(figures, command=command, commit=commit, quiet=quiet)
@@ -167,7 +167,7 @@ def _append_records(path: str, figures: list[dict], quiet: bool | None) -> None:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from panoptes.bench import records
+    from panoptes.lab.bench import records
 
     page = records.write_page(args.results, args.out)
     print(f"wrote {page} from {args.results}/*.jsonl")

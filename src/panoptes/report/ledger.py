@@ -182,7 +182,7 @@ def git_state(where: Path) -> dict[str, Any]:
 
 
 def command_line() -> str:
-    """The command as typed: ``python -m panoptes.ablations ...`` (``-m`` puts the file in argv[0])."""
+    """The command as typed: ``python -m panoptes.lab.ablations ...`` (``-m`` puts the file in argv[0])."""
     if not sys.argv:
         return "?"
     first = Path(sys.argv[0])

@@ -42,6 +42,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "interfaces",
         "keys",
         "locks",
+        "guard",  # run_guarded: what a failed command shows, for the CLI and the lab's entry points alike
     ),
     ("registry", "catalogue", "config", "tools"),
     ("robot", "observations"),
@@ -53,7 +54,13 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("training",),
     ("serve",),  # the policy server (training: checkpoints) and its client, which sim.evaluate uses
     ("sim",),
-    ("interop", "report", "bench", "gym", "stages", "matrix", "ablations", "demo", "cli"),
+    ("interop", "report", "gym"),
+    # The lab wing: the pipelines (demo, ablations, their shared stages and the matrix engines) and the
+    # measurements (bench, the video tools). Nothing of the library imports it. It sits below the CLI,
+    # not above: ``panoptes bench`` dispatches into it, and it imports nothing of the CLI (its entry
+    # points take run_guarded from guard), so lab -> cli would be flagged upward and cli -> lab is not.
+    ("lab",),
+    ("cli",),
 )
 
 # Each room of panoptes_hw -> the panoptes room whose layer it sits in (it may import that layer and
@@ -72,7 +79,7 @@ HW_ROOMS: dict[str, str] = {
     "terminal": "data",
     "rollout": "runtime",  # a policy rollout on the real robot
     "twin": "sim",  # the simulated task behind the hardware interfaces
-    "bench": "bench",
+    "bench": "lab",  # measurements of the bus and the cameras
     "cli": "cli",  # `panoptes hw ...`, sharing the serve command's arguments
 }
 

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from panoptes.bench.common import Figure, emit, log
-from panoptes.bench.workloads import ObservationStream, bench_config, build_policy, config_summary
 from panoptes.keys import CAMERA_VALID, IMAGES, JOINTS
+from panoptes.lab.bench.common import Figure, emit, log
+from panoptes.lab.bench.workloads import ObservationStream, bench_config, build_policy, config_summary
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

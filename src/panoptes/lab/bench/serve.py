@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from panoptes.bench.common import Figure, emit, interleaved, log
-from panoptes.bench.workloads import ObservationStream, bench_config, build_policy, config_summary, stand_in_stats
+from panoptes.lab.bench.common import Figure, emit, interleaved, log
+from panoptes.lab.bench.workloads import ObservationStream, bench_config, build_policy, config_summary, stand_in_stats
 
 PAPER = "experiments/sweep/whole_body.yaml"
 TOKEN = "bench-serve-token"  # not a secret: the server listens on the loopback for this run only
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def chunk_figures(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from panoptes.bench.common import threads
+    from panoptes.lab.bench.common import threads
     from panoptes.policy.inference import InferenceConfig, InferenceEngine
     from panoptes.serve.client import ClientConfig, RemotePolicy
     from panoptes.serve.server import server_process

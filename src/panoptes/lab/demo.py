@@ -5,11 +5,11 @@ EfficientNet-Lite0 features, cached once) -> evaluate the checkpoint closed-loop
 camera-dropout scenarios beside the expert and do-nothing reference rows -> print the table and where
 the MLflow runs and the checkpoint are.
 
-Every stage's size can be changed from the command line (``python -m panoptes.demo --help``); the
+Every stage's size can be changed from the command line (``python -m panoptes.lab.demo --help``); the
 defaults are what the README's measured figures used.
 
 Run again, it continues where it stopped: the collected episodes are reused, a finished training run
-of the same config is reused and a half-trained one resumes (``panoptes.stages``), and finished
+of the same config is reused and a half-trained one resumes (``panoptes.lab.stages``), and finished
 evaluations are read back, each said so. SIGINT/SIGTERM stop it with what was kept and exit 130/143.
 """
 
@@ -21,20 +21,17 @@ import sys
 import time
 from pathlib import Path
 
+from panoptes.lab.stages import DEMO_ACTION_NOISE, evaluate_or_reuse, train_or_reuse
 from panoptes.signals import exit_code, signal_name
 
-EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "sweep" / "cpu.yaml"
-# Executed-target noise while collecting (sim/collect.py, DART). The sweep-easy expert still scores 0.96
-# on 6 seeds at 0.04 rad (1.00 at 0.03, 0.81 at 0.05): a policy's errors of a few hundredths of a radian
-# at joints 0 and 2 lift the flat body, and demonstrations without such states never show the way back.
-DEMO_ACTION_NOISE = 0.04
+EXPERIMENT = Path(__file__).resolve().parents[3] / "experiments" / "sweep" / "cpu.yaml"
 # Closed-loop evaluation while training (sim/closed_loop.py): 2 seeded nominal episodes after epochs 15,
 # 30 and 45; the final evaluation then uses the checkpoint that scored best (ties: the later one).
 CLOSED_LOOP = ["closed_loop.enabled=true", "closed_loop.every_n_epochs=15", "closed_loop.episodes=2"]
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m panoptes.demo", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m panoptes.lab.demo", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="sweep-easy", help="sim task for collection and evaluation")
     p.add_argument("--episodes", type=int, default=16, help="demonstrations to collect")
     p.add_argument("--eval-episodes", type=int, default=2, help="rollouts per scenario and row")
@@ -171,35 +168,6 @@ def write_page(uri: str, out: Path) -> Path:
     return page.resolve()
 
 
-def train_or_reuse(cfg, **kwargs):
-    """``train(cfg)``, unless a run of exactly this config finished (reused) or stopped half-way
-    (resumed); says which."""
-    from panoptes.stages import finished_run, unfinished_run
-    from panoptes.training.fit import TrainResult, train
-
-    done = finished_run(cfg)
-    if done is not None:
-        print(f"training already finished in {done['run_dir']}: reusing {done['checkpoint']} (skipped)")
-        return TrainResult(run_dir=Path(done["run_dir"]), checkpoint=Path(done["checkpoint"]), metrics=done["metrics"],
-                           mlflow_run_id=done.get("mlflow", {}).get("run_id"), mlflow_uri=done.get("mlflow", {}).get("uri"),
-                           steps=done["steps"], seconds=done["seconds"])  # fmt: skip
-    half = unfinished_run(cfg)
-    if half is not None:
-        print(f"resuming the half-trained run {half}")
-    return train(cfg, resume=half, **kwargs)
-
-
-def evaluate_or_reuse(spec: str, cfg) -> dict:
-    from panoptes.sim.evaluate import evaluate
-    from panoptes.stages import finished_eval
-
-    done = finished_eval(spec, cfg, cfg.variant)
-    if done is not None:
-        print(f"  {cfg.scenario:<16} {cfg.variant:<12} already evaluated: {done['json']} (skipped)")
-        return done
-    return evaluate(spec, cfg)
-
-
 def print_table(rows: list[dict], scenarios: list[str]) -> None:
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     by = {(r["variant"], r["scenario"]): r for r in rows}
@@ -214,6 +182,6 @@ def print_table(rows: list[dict], scenarios: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    from panoptes.cli.main import run_guarded
+    from panoptes.guard import run_guarded
 
     sys.exit(run_guarded(main))

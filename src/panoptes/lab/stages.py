@@ -5,6 +5,9 @@ run skips it and says so, and a half-trained run resumes instead of starting ove
   checkpoint it names, and its ``config.yaml`` is the config this pipeline would train now.
 - It is *half-trained* when the config matches and it has a resume point but no summary.
 - An evaluation is *finished* when its ``result.json`` exists with the same policy and settings.
+
+``train_or_reuse`` and ``evaluate_or_reuse`` are the stages both pipelines run; they share them through
+this module, not through each other.
 """
 
 from __future__ import annotations
@@ -17,6 +20,11 @@ from typing import Any
 import yaml
 
 from panoptes.config import ExperimentConfig
+
+# Executed-target noise while collecting (sim/collect.py, DART). The sweep-easy expert still scores 0.96
+# on 6 seeds at 0.04 rad (1.00 at 0.03, 0.81 at 0.05): a policy's errors of a few hundredths of a radian
+# at joints 0 and 2 lift the flat body, and demonstrations without such states never show the way back.
+DEMO_ACTION_NOISE = 0.04
 
 
 def _same_config(run_dir: Path, cfg: ExperimentConfig) -> bool:
@@ -71,3 +79,30 @@ def finished_eval(spec: str, cfg: Any, variant: str) -> dict[str, Any] | None:
     if result.get("policy") != spec or result.get("config") != wanted:
         return None
     return {**result, "json": str(path)}
+
+
+def train_or_reuse(cfg, **kwargs):
+    """``train(cfg)``, unless a run of exactly this config finished (reused) or stopped half-way
+    (resumed); says which."""
+    from panoptes.training.fit import TrainResult, train
+
+    done = finished_run(cfg)
+    if done is not None:
+        print(f"training already finished in {done['run_dir']}: reusing {done['checkpoint']} (skipped)")
+        return TrainResult(run_dir=Path(done["run_dir"]), checkpoint=Path(done["checkpoint"]), metrics=done["metrics"],
+                           mlflow_run_id=done.get("mlflow", {}).get("run_id"), mlflow_uri=done.get("mlflow", {}).get("uri"),
+                           steps=done["steps"], seconds=done["seconds"])  # fmt: skip
+    half = unfinished_run(cfg)
+    if half is not None:
+        print(f"resuming the half-trained run {half}")
+    return train(cfg, resume=half, **kwargs)
+
+
+def evaluate_or_reuse(spec: str, cfg) -> dict:
+    from panoptes.sim.evaluate import evaluate
+
+    done = finished_eval(spec, cfg, cfg.variant)
+    if done is not None:
+        print(f"  {cfg.scenario:<16} {cfg.variant:<12} already evaluated: {done['json']} (skipped)")
+        return done
+    return evaluate(spec, cfg)

@@ -28,7 +28,7 @@ import sys
 from statistics import median
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, log, target
+from panoptes.lab.bench.common import Figure, emit, log, target
 
 TARGET_VS_QUIET = 0.6  # with one core busy, at least 0.6x of the quiet throughput
 WORKLOADS = ("train", "chunk", "collect")

@@ -16,8 +16,8 @@ import time
 from statistics import median
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
-from panoptes.bench.workloads import (
+from panoptes.lab.bench.common import Figure, emit, interleaved, log, measured, target
+from panoptes.lab.bench.workloads import (
     REFERENCE,
     ObservationStream,
     as_tensors,

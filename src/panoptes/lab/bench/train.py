@@ -28,8 +28,8 @@ from statistics import median
 from typing import Any
 
 from panoptes import threads
-from panoptes.bench.common import Figure, emit, log, measured, target
-from panoptes.bench.workloads import REFERENCE, bench_config, config_summary, is_paper_config
+from panoptes.lab.bench.common import Figure, emit, log, measured, target
+from panoptes.lab.bench.workloads import REFERENCE, bench_config, config_summary, is_paper_config
 
 TARGET_VS_REFERENCE = 30.0  # >= 30x the reference's samples/s with the cache, paper configuration
 EPISODE_STEPS = 40  # longest generated episode; shorter when fewer windows are needed

@@ -11,8 +11,8 @@ import argparse
 from statistics import median
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, interleaved, log
-from panoptes.bench.workloads import bench_config, config_summary
+from panoptes.lab.bench.common import Figure, emit, interleaved, log
+from panoptes.lab.bench.workloads import bench_config, config_summary
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

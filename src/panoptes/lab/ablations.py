@@ -3,7 +3,7 @@
 The matrix is a set of *cells*: one per (variant, training seed), which trains
 ``experiments/<task>/<variant>.yaml`` under the compute profile and then evaluates the checkpoint
 closed-loop on each scenario, plus one *reference* cell per reference row (scripted expert,
-do-nothing). Cells run on an engine (``panoptes.matrix``): Ray by default (a local Ray on this
+do-nothing). Cells run on an engine (``panoptes.lab.matrix``): Ray by default (a local Ray on this
 machine; ``--address`` or ``RAY_ADDRESS`` for a cluster), or ``--engine local`` (in this process,
 one after another). The design note is ``docs/ablations.md``.
 
@@ -23,7 +23,7 @@ with 95 % intervals and paired differences. One MLflow store for every cell: ``-
 (a sqlite file here, a tracking server's ``http://`` URI on a cluster).
 
 Run again, it continues: finished cells and evaluations are found on disk and skipped, a half-trained
-cell resumes (``panoptes.stages``, through ``panoptes.demo.train_or_reuse``), each said so.
+cell resumes (``panoptes.lab.stages``, the stages ``make demo`` shares), each said so.
 """
 
 from __future__ import annotations
@@ -38,11 +38,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from panoptes.demo import DEMO_ACTION_NOISE, evaluate_or_reuse, train_or_reuse
 from panoptes.errors import ConfigError
+from panoptes.lab.stages import DEMO_ACTION_NOISE, evaluate_or_reuse, finished_run, train_or_reuse, unfinished_run
 from panoptes.signals import exit_code, handle_signals, signal_name
 
-EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+EXPERIMENTS = Path(__file__).resolve().parents[3] / "experiments"
 # Under the cpu profile, a variant that trains its encoder on raw frames (no feature cache) gets a
 # smaller batch: 64 windows x 42 frames through a ResNet-34 would need tens of GB of activations.
 CPU_PROFILE_ADJUST = {"resnet_scratch": ["data.batch_size=8"]}
@@ -87,7 +87,7 @@ class CellSpec:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m panoptes.ablations", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m panoptes.lab.ablations", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="sweep", choices=sorted(VARIANTS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds per variant")
     p.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
@@ -233,7 +233,6 @@ def _train(spec: CellSpec) -> dict[str, Any]:
     """Train, resume or reuse the cell's run. Its minutes are the sum of its fit segments (a resumed run
     adds the time before the stop; a segment cut short by SIGKILL is lost), kept in ``segments.json``."""
     from panoptes.config import load_experiment
-    from panoptes.stages import finished_run, unfinished_run
 
     cfg = load_experiment(spec.experiment, list(spec.overrides), profiles=[spec.profile] if spec.profile else [])
     done = finished_run(cfg) is not None
@@ -343,7 +342,7 @@ def _in_ledger(record: dict[str, Any], path: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from panoptes.data.identity import dataset_identity
-    from panoptes.matrix import make_engine
+    from panoptes.lab.matrix import make_engine
     from panoptes.report.ledger import Ledger, commit_record
 
     args = parse_args(argv)
@@ -495,6 +494,6 @@ def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
 
 
 if __name__ == "__main__":
-    from panoptes.cli.main import run_guarded
+    from panoptes.guard import run_guarded
 
     sys.exit(run_guarded(main))

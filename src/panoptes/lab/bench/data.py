@@ -23,9 +23,9 @@ from pathlib import Path
 from statistics import median
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, interleaved, log, measured, target
-from panoptes.bench.workloads import bench_config, config_summary
 from panoptes.keys import ACTION
+from panoptes.lab.bench.common import Figure, emit, interleaved, log, measured, target
+from panoptes.lab.bench.workloads import bench_config, config_summary
 
 TARGET_FRACTION = 0.8  # the loader reaches >= 80 % of the raw decode loop's rate
 

@@ -1,4 +1,4 @@
-"""``python -m panoptes.gym.bench``: environment steps per second, one JSON line per figure.
+"""``python -m panoptes.lab.bench.gym``: environment steps per second, one JSON line per figure.
 
 - ``single``: one environment stepped with random actions (one step = one observation period: three
   control ticks of physics, every observed camera rendered, the camera poses from kinematics);
@@ -9,7 +9,7 @@
 
 The environments observe the whole body and the top-down camera by default, the 22 cameras collection
 records, so the three rates are comparable. Resets, start-up and worker spawning are not timed. Figures
-follow ``panoptes.bench``'s format (median and spread over ``--repeats``, the machine, the config).
+follow ``panoptes.lab.bench``'s format (median and spread over ``--repeats``, the machine, the config).
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, log
+from panoptes.lab.bench.common import Figure, emit, log
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m panoptes.gym.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m panoptes.lab.bench.gym", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="panoptes/SweepEasy-v0", help="environment id (panoptes.gym.ENVIRONMENTS)")
     p.add_argument("--size", type=int, default=96, help="render side in pixels (square), as sim collect --size")
     p.add_argument("--cameras", default="whole-body", help="observation variant the environments observe")
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         known = ", ".join(panoptes.gym.ENVIRONMENTS)
         print(f"unknown environment {args.env!r}; choose one of: {known}", file=sys.stderr)
         return 2
-    from panoptes.bench import common, records
+    from panoptes.lab.bench import common, records
 
     quiet = records.others_cores() < records.QUIET_OTHERS_CORES if args.record else None  # before we start
     common.EMITTED = [] if args.record else None
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.record:
             argv_shown = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--record")]
             argv_shown = [a for a in argv_shown if a != args.record]
-            command = " ".join(["python -m panoptes.gym.bench", *argv_shown])
+            command = " ".join(["python -m panoptes.lab.bench.gym", *argv_shown])
             recs = records.from_run(common.EMITTED, command=command, commit=records.git_commit(), quiet=quiet)
             log(f"{records.append(args.record, recs)} record(s) appended to {args.record} (quiet machine: {quiet})")
     finally:

@@ -142,7 +142,7 @@ def load_avg() -> str:
 def from_bench(
     fig: dict[str, Any], *, command: str, commit: str, quiet: bool | None, date: str | None = None
 ) -> Record:
-    """The record of one ``panoptes bench`` JSON line (``panoptes.bench.common.Figure.record()``) that
+    """The record of one ``panoptes bench`` JSON line (``panoptes.lab.bench.common.Figure.record()``) that
     this process just measured."""
     m = fig.get("machine", {})
     name = f"bench {fig['bench']}: {fig['figure']}" + (f" ({fig['variant']})" if fig.get("variant") else "")

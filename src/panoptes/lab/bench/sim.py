@@ -23,8 +23,8 @@ from pathlib import Path
 from statistics import median
 from typing import Any
 
-from panoptes.bench.common import Figure, emit, interleaved, log, target
-from panoptes.bench.workloads import bench_config, build_policy, config_summary
+from panoptes.lab.bench.common import Figure, emit, interleaved, log, target
+from panoptes.lab.bench.workloads import bench_config, build_policy, config_summary
 
 TARGET_STEP_S = 0.070  # one control step rendering 21 cameras at 96x96 (rendering alone ~58 ms)
 

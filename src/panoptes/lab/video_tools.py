@@ -1,7 +1,7 @@
 """The README's still frame and the video-cost measurement, as commands:
 
-    python -m panoptes.sim.video_tools still docs/mosaic.png
-    python -m panoptes.sim.video_tools cost [EPISODES]
+    python -m panoptes.lab.video_tools still docs/mosaic.png
+    python -m panoptes.lab.video_tools cost [EPISODES]
 
 Apart from ``panoptes.sim.episode_video`` because they run whole evaluations (``sim.evaluate``), which
 itself draws its videos through ``episode_video``.
@@ -93,7 +93,7 @@ def video_cost(*, task: str = "sweep-easy", episodes: int = 2, size: int = 96, o
             "video_work_s_per_episode": float(np.mean(video_s)), "loadavg": os.getloadavg()}  # fmt: skip
 
 
-if __name__ == "__main__":  # python -m panoptes.sim.video_tools still docs/mosaic.png | cost
+if __name__ == "__main__":  # python -m panoptes.lab.video_tools still docs/mosaic.png | cost
     import json
     import sys
 
@@ -102,4 +102,4 @@ if __name__ == "__main__":  # python -m panoptes.sim.video_tools still docs/mosa
     elif sys.argv[1:2] == ["still"]:
         print(expert_still(sys.argv[2] if len(sys.argv) > 2 else "mosaic.png"))
     else:
-        raise SystemExit("usage: python -m panoptes.sim.video_tools still OUT.png | cost [EPISODES]")
+        raise SystemExit("usage: python -m panoptes.lab.video_tools still OUT.png | cost [EPISODES]")

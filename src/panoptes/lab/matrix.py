@@ -1,4 +1,4 @@
-"""Engines that run the cells of an experiment matrix (``panoptes.ablations``): one interface, two kinds.
+"""Engines that run the cells of an experiment matrix (``panoptes.lab.ablations``): one interface, two kinds.
 
 - ``RayEngine``: every cell is a Ray task reserving ``cpus``/``gpus``. With no address (and no
   ``RAY_ADDRESS``) it starts a local Ray sized to ``parallel`` cells at once; with one it joins that
