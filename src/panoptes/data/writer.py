@@ -297,8 +297,7 @@ class ShardWriter:
         with on_path(self.root, "open the dataset folder"):
             self._lock = FolderLock.acquire(  # before touching anything in the folder
                 self.root,
-                busy="{root} is being written by another process ({holder}); two writers into one folder lose "
-                "episodes",
+                busy="{root} is being written by another process ({holder}); two writers into one folder lose episodes",
                 hint="wait for it to finish (or stop it), or write to another folder",
             )
         weakref.finalize(self, self._lock.release)
