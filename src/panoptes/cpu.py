@@ -14,13 +14,23 @@ from pathlib import Path
 
 
 @cache
+def cpuinfo() -> str:
+    """``/proc/cpuinfo`` ("" where there is none)."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def cpu_model() -> str:
+    """The CPU's model name as the kernel gives it ("" when it does not)."""
+    return next((ln.split(":", 1)[1].strip() for ln in cpuinfo().splitlines() if ln.startswith("model name")), "")
+
+
+@cache
 def has_amx_bf16() -> bool:
     """Whether this CPU has AMX-BF16 tiles (where bf16 matrix products are several times faster)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        flags = ""
-    if " amx_bf16" in flags:
+    if " amx_bf16" in cpuinfo():
         return True
     import torch
 

@@ -119,7 +119,9 @@ def _runner(module: str):
             raise ConfigError(f"--contend-after must be >= 0, got {args.contend_after}")
         if args.record and not args.record.endswith(".jsonl"):
             raise ConfigError(f"--record takes a FILE.jsonl, got {args.record!r}; put --record after the overrides")
-        quiet = _quiet_now() if args.record else None  # before our own busy processes start
+        from panoptes.lab.bench.records import quiet_now
+
+        quiet = quiet_now() if args.record else None  # before our own busy processes start
         if args.record:
             common.EMITTED = []
         try:
@@ -139,13 +141,6 @@ def _runner(module: str):
     return run
 
 
-def _quiet_now() -> bool:
-    """Whether other processes leave this machine's CPUs alone now (``records.QUIET_OTHERS_CORES``)."""
-    from panoptes.lab.bench import records
-
-    return records.others_cores() < records.QUIET_OTHERS_CORES
-
-
 def _command() -> str:
     """The command that ran, as a user would type it, without ``--record``."""
     argv = list(sys.argv[1:])
@@ -160,9 +155,7 @@ def _append_records(path: str, figures: list[dict], quiet: bool | None) -> None:
     from panoptes.lab.bench import records
     from panoptes.lab.bench.common import log
 
-    commit, command = records.git_commit(), _command()
-    recs = records.from_run(figures, command=command, commit=commit, quiet=quiet)
-    n = records.append(path, recs)
+    n = records.append_run(path, figures, command=_command(), quiet=quiet)
     log(f"{n} record(s) appended to {path} (quiet machine: {quiet}); `make results` rewrites docs/results.md")
 
 

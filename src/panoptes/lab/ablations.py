@@ -322,8 +322,7 @@ def build_record(
                                            "batch_size")}  # fmt: skip
     evaluations = {e["scenario"]: {"episodes": e["episodes"], "score_mean": e["score_mean"], "minutes": e["minutes"]}
                    for e in result["evals"]}  # fmt: skip
-    demo_fields = ("task", "count", "seeds", "trajectory_sha256", "images_sha256")
-    demonstrations = {k: demos.get(k) for k in demo_fields} if spec.seed is not None else None  # refs: none
+    demonstrations = _demonstrations(demos) if spec.seed is not None else None  # a reference row trains on none
     return {
         "schema": ledger.SCHEMA, "cell": spec.name, "variant": spec.variant, "seed": spec.seed, "protocol": proto,
         "training": training,
@@ -332,6 +331,11 @@ def build_record(
         "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
         "demonstrations": demonstrations, "evaluations": evaluations, "date": ledger.now(),
     }  # fmt: skip
+
+
+def _demonstrations(demos: dict[str, Any]) -> dict[str, Any]:
+    """What a record keeps of the demonstrations' identity (``panoptes.data.identity``)."""
+    return {k: demos.get(k) for k in ("task", "count", "seeds", "trajectory_sha256", "images_sha256")}
 
 
 def _in_ledger(record: dict[str, Any], path: Path) -> str:
@@ -481,10 +485,10 @@ def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
            "machine": ledger.machine(threads=torch.get_num_threads(), feature_precision=PINNED_PRECISION,
                                      eval_precision=PINNED_PRECISION),
            "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
-           "demonstrations": {k: demos.get(k) for k in ("task", "count", "seeds", "trajectory_sha256", "images_sha256")},
+           "demonstrations": _demonstrations(demos),
            "checkpoint_sha256": ledger.sha256_file(result.checkpoint), "date": ledger.now()}  # fmt: skip
     path = book.root / "pilot.json"
-    ledger._write_json(path, out)
+    ledger.write_json(path, out)
     for p in choice["curve"]:
         print(f"  {p['steps']:>6} steps: {p['mean']:.3f} (n={p['n']})")
     print(f"chosen budget: {choice['steps']} steps ({choice['rule']}); written to {path}")

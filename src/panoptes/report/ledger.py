@@ -76,12 +76,12 @@ class Ledger:
         have = self.protocol()
         if have is None:
             self.root.mkdir(parents=True, exist_ok=True)
-            _write_json(self.root / PROTOCOL, protocol)
+            write_json(self.root / PROTOCOL, protocol)
             return None
         differ = {k for k in set(have) | set(protocol) if have.get(k) != protocol.get(k)}
         trained = any(r["seed"] is not None for r in self.records())
         if differ and not trained and differ <= set(TRAINING_KEYS):
-            _write_json(self.root / PROTOCOL, protocol)
+            write_json(self.root / PROTOCOL, protocol)
             return f"{self.root / PROTOCOL}: no trained cell yet, so the training settings are now the run's ({', '.join(sorted(differ))})"
         if differ:
             shown = "; ".join(f"{k}: ledger {have.get(k)!r}, now {protocol.get(k)!r}" for k in sorted(differ))
@@ -105,7 +105,7 @@ class Ledger:
         check_record(record, self.path(record["cell"]))
         self.cells_dir.mkdir(parents=True, exist_ok=True)
         path = self.path(record["cell"])
-        _write_json(path, record)
+        write_json(path, record)
         return path
 
 
@@ -158,13 +158,9 @@ def machine(*, threads: int, feature_precision: str, eval_precision: str) -> dic
 
 
 def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from panoptes.cpu import cpu_model as model
+
+    return model() or platform.processor() or platform.machine()
 
 
 def git_state(where: Path) -> dict[str, Any]:
@@ -228,7 +224,7 @@ def _read_json(path: Path) -> Any:
         raise LedgerError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
 
 
-def _write_json(path: Path, payload: Any) -> None:
+def write_json(path: Path, payload: Any) -> None:
     from panoptes.data.writer import atomic_write_text
 
     atomic_write_text(path, json.dumps(payload, indent=1) + "\n")

@@ -33,7 +33,6 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import cache
 from queue import Empty
 from typing import Any
 
@@ -54,27 +53,18 @@ CONTEND_AFTER = 0.0  # seconds into the run they started (--contend-after)
 # ---- the machine --------------------------------------------------------------------------------------
 
 
-@cache
-def _cpuinfo() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return f.read()
-    except OSError:
-        return ""
-
-
 def machine() -> dict[str, Any]:
     """CPU model, cores, AMX, accelerator and library versions (what a figure depends on)."""
     import torch
 
-    model = next(
-        (line.split(":", 1)[1].strip() for line in _cpuinfo().splitlines() if line.startswith("model name")), ""
-    )
+    from panoptes.cpu import cpu_model, cpuinfo
+
+    model = cpu_model()
     info: dict[str, Any] = {
         "cpu": model or platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
         "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "amx_bf16": " amx_bf16" in _cpuinfo(),
+        "amx_bf16": " amx_bf16" in cpuinfo(),
         "torch": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,

@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from panoptes.lab.bench import common, records
 
-    quiet = records.others_cores() < records.QUIET_OTHERS_CORES if args.record else None  # before we start
+    quiet = records.quiet_now() if args.record else None  # before our own work starts
     common.EMITTED = [] if args.record else None
     try:
         figures = {"single": single, "async-2": vectorised, "collect": collection}
@@ -152,8 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             argv_shown = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--record")]
             argv_shown = [a for a in argv_shown if a != args.record]
             command = " ".join(["python -m panoptes.lab.bench.gym", *argv_shown])
-            recs = records.from_run(common.EMITTED, command=command, commit=records.git_commit(), quiet=quiet)
-            log(f"{records.append(args.record, recs)} record(s) appended to {args.record} (quiet machine: {quiet})")
+            n = records.append_run(args.record, common.EMITTED, command=command, quiet=quiet)
+            log(f"{n} record(s) appended to {args.record} (quiet machine: {quiet})")
     finally:
         common.EMITTED = None
     return 0

@@ -97,11 +97,9 @@ class Record:
 
 
 def cpu_model() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return UNKNOWN
-    return next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), UNKNOWN)
+    from panoptes.cpu import cpu_model as model
+
+    return model() or UNKNOWN
 
 
 def machine(threads: int | None = None) -> Machine:
@@ -198,6 +196,16 @@ def from_run(figures: Sequence[dict[str, Any]], *, command: str, commit: str, qu
 
 
 # ---- files ---------------------------------------------------------------------------------------------------
+
+
+def quiet_now() -> bool:
+    """Whether other processes leave this machine's CPUs alone now (``QUIET_OTHERS_CORES``)."""
+    return others_cores() < QUIET_OTHERS_CORES
+
+
+def append_run(path: str | os.PathLike, figures: Sequence[dict[str, Any]], *, command: str, quiet: bool | None) -> int:
+    """Append the records of one bench run's figures (its JSON lines) to ``path``. -> how many."""
+    return append(path, from_run(figures, command=command, commit=git_commit(), quiet=quiet))
 
 
 def append(path: str | os.PathLike, records: Iterable[Record]) -> int:
