@@ -107,13 +107,14 @@ class PanoptesEnv(gymnasium.Env):
         cfg = self.runner_config
         dt, dt_a = 1.0 / cfg.control_hz, 1.0 / cfg.action_hz
         # The runner's schedule for chunks of one action: the new action replaces the one executing at
-        # the first tick its chunk is due, measured from the time the executing one's observation was
-        # sampled (the clock's reading, a little ahead of the tick once the physics time drifts). Not
-        # due within this period, it would never have been asked for: the next observation's is.
+        # the tick nearest the time its chunk is due, measured from the time the executing one's
+        # observation was sampled (the clock's reading, a little ahead of the tick once the physics
+        # time drifts). Not due within this period, it would never have been asked for: the next
+        # observation's is.
         pending, observed_at = action, self._assembler.history[-1].time
         terminated = truncated = False
         for _ in range(self.per_obs):
-            if pending is not None and chunk_due(self._tick * dt, self._action_start, 1, dt_a):
+            if pending is not None and chunk_due(self._tick * dt, self._action_start, 1, dt_a, dt):
                 self._action, self._action_start, pending = pending, observed_at, None
             target, slowed = limit_target(self._action, self._last, self._limits, cfg.max_velocity, dt)
             self.sim.command_joints(target)

@@ -115,11 +115,13 @@ def predict_chunk(policy: ChunkPolicy, obs: RuntimeObservation) -> np.ndarray:
     return out[0]
 
 
-def chunk_due(t: float, start: float | None, T_a: int, dt_a: float) -> bool:
+def chunk_due(t: float, start: float | None, T_a: int, dt_a: float, dt_c: float) -> bool:
     """Whether a synchronous runner asks for the next chunk at the control tick due at ``t``: there is
     none yet (``start`` None), or the current one, predicted from the observation sampled at ``start``
-    (the clock's reading), has had its ``T_a`` actions' time."""
-    return start is None or t >= start + T_a * dt_a - 1e-9
+    (the clock's reading), has had its ``T_a`` actions' time, to the nearest control tick (period
+    ``dt_c``). The clock's reading is a little after the tick it was taken at (a simulator's physics
+    step, a real clock's jitter); an exact comparison would ask one whole tick late, every chunk."""
+    return start is None or t >= start + T_a * dt_a - dt_c / 2
 
 
 def limit_target(
@@ -222,7 +224,7 @@ class ChunkRunner:
     def _next_chunk(self, chunk: _Chunk | None, t: float, dt_a: float) -> _Chunk:
         ends = None if chunk is None else chunk.start + self.T_a * dt_a
         if not self.config.asynchronous:
-            if chunk_due(t, None if chunk is None else chunk.start, self.T_a, dt_a):
+            if chunk_due(t, None if chunk is None else chunk.start, self.T_a, dt_a, 1.0 / self.config.control_hz):
                 chunk = self._infer_now()
             return chunk
         # Asynchronous: take a finished chunk; ask for the next one early enough to arrive in time.
@@ -256,7 +258,8 @@ class ChunkRunner:
         due = chunk.start + self.T_a * dt_a  # when the next chunk is asked for (synchronous)
         if self.config.asynchronous:
             due -= self._lead(dt_a)
-        if not (due - (T_o - 1) * dt_a - 1e-9 <= t < due - 1e-9) or due >= self._end - 1e-9:
+        half = 0.5 / self.config.control_hz  # the tick nearest a time, as chunk_due
+        if not (due - (T_o - 1) * dt_a - half <= t < due - half) or due >= self._end - 1e-9:
             return
         newest = {k: v[:, -1:] for k, v in self.assembler.observation().items()}  # (1, 1, ...): this step only
         if not self.config.asynchronous:
