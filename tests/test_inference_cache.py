@@ -329,4 +329,5 @@ def test_decoder_layer_is_torchs_pre_norm_layer_and_its_cache_path_is_its_forwar
     got.square().sum().backward()
     grads = dict(torch_layer.named_parameters())
     for name, p in ours.named_parameters():
-        torch.testing.assert_close(p.grad, grads[name].grad, rtol=1e-4, atol=1e-5, msg=name)
+        want = grads[name].grad  # float32 sums in another order: tolerance on the gradient's scale (~400 here)
+        torch.testing.assert_close(p.grad, want, rtol=1e-4, atol=1e-6 * float(want.abs().max()), msg=name)
