@@ -80,6 +80,14 @@ def test_bench_fk(capsys):
     assert variants(records, "seconds_per_config") == {"batched", "inference-call", "per-config"}
 
 
+def test_bench_encoder(capsys):
+    records = figures(capsys, "encoder", "--baseline", "--repeats", "2", "--batch", "4")
+    assert variants(records, "images_per_s") == {"encoder", "eager"}
+    (fig,) = [r for r in records if r["variant"] == "encoder"]
+    assert fig["extra"]["relative_difference"] == 0.0  # tiny-cnn has no inference copy: the same network
+    assert fig["config"]["inference_copy"] is False and "speedup_vs_eager" in fig["ratio"]
+
+
 def test_bench_sim(capsys):
     pytest.importorskip("mujoco")
     argv = ["sim", "--baseline", "--repeats", "2", "--size", "16", "--episodes", "1", "--episode-seconds", "0.5"]

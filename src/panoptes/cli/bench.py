@@ -1,4 +1,4 @@
-"""``panoptes bench inference|train|data|sim|fk|all|report``: benchmarks that print one JSON line per figure.
+"""``panoptes bench inference|train|data|sim|encoder|fk|all|report``: benchmarks that print one JSON line per figure.
 
 Each figure carries its median and spread over ``--repeats``, the machine, the threads and the
 configuration; ``--baseline`` adds the naive path, measured in the same run, and the ratio to it.
@@ -29,6 +29,7 @@ BENCHES = {
     ),
     "data": ("panoptes.lab.bench.data", "the shard loader against a raw decode loop over the same shards", PAPER, 3),
     "sim": ("panoptes.lab.bench.sim", "simulator step and render, collection and closed-loop evaluation", CPU, 5),
+    "encoder": ("panoptes.lab.bench.encoder", "the frozen encoder's images/s: its inference copy vs eager", CPU, 5),
     "fk": ("panoptes.lab.bench.fk", "forward kinematics of the camera poses", PAPER, 20),
     "precision": ("panoptes.lab.bench.precision", "bf16 against fp32 actions of the inference engine", PAPER, 3),
     "serve": (

@@ -76,6 +76,10 @@ class VisionEncoder(nn.Module):
     The three steps are separate so the policy can colour-jitter between ``resize`` and ``normalize``
     and a feature cache can batch them. ``weights_file`` is the file the weights came from (``None``:
     random init), which ``identity`` reports for cache keys.
+
+    ``fold_for_inference``: once frozen, run a copy with the batch norms folded into the convolutions,
+    in channels-last layout (``panoptes.encoders.inference``); the module itself, its state dict and
+    checkpoints are unchanged. For convnets; the copy is rebuilt whenever a weight or buffer changes.
     """
 
     def __init__(
@@ -86,6 +90,7 @@ class VisionEncoder(nn.Module):
         backbone: nn.Module,
         weights_file: Path | None,
         center_crop: bool = True,
+        fold_for_inference: bool = False,
     ) -> None:
         super().__init__()
         self.name = name
@@ -94,6 +99,7 @@ class VisionEncoder(nn.Module):
         self.weights_file = weights_file
         self.center_crop = center_crop
         self.frozen = False
+        self.fold_for_inference = fold_for_inference
         self.register_buffer("_mean", torch.tensor(spec.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(spec.std).view(1, 3, 1, 1), persistent=False)
 
@@ -122,12 +128,25 @@ class VisionEncoder(nn.Module):
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         """normalised (N, 3, S, S) -> (N, feature_dim)."""
-        out = self.backbone(pixels)
+        fast = self._inference_backbone() if self.frozen and self.fold_for_inference else None
+        out = self.backbone(pixels) if fast is None else fast(pixels.contiguous(memory_format=torch.channels_last))
         if out.ndim != 2 or out.shape[1] != self.spec.feature_dim:
             raise RuntimeError(
                 f"encoder {self.name!r} returned shape {tuple(out.shape)}, its spec says (N, {self.spec.feature_dim})"
             )
         return out
+
+    def _inference_backbone(self) -> nn.Module | None:
+        """The folded copy for the backbone's current weights (built on first use, and again after any
+        weight or buffer changed: a load, a move, an in-place edit), or None where it does not apply."""
+        from panoptes.encoders.inference import inference_copy
+
+        tensors = [*self.backbone.parameters(), *self.backbone.buffers()]
+        key = tuple((t.device, t.dtype, t.data_ptr(), t._version) for t in tensors)
+        have = self.__dict__.get("_fast")  # not a submodule: no state dict entry, no parameters
+        if have is None or have[0] != key:
+            have = self.__dict__["_fast"] = (key, inference_copy(self.backbone, self.spec.input_size))
+        return have[1]
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (N, H, W, 3) -> (N, feature_dim), no augmentation."""
@@ -167,6 +186,7 @@ class VisionEncoder(nn.Module):
             "input_size": self.spec.input_size,
             "center_crop": self.center_crop,
             "frozen": self.frozen,
+            **({"inference": "batch norms folded, channels-last"} if self.fold_for_inference else {}),
         }
 
 

@@ -101,4 +101,4 @@ def efficientnet_lite0(cfg: EncoderConfig) -> VisionEncoder:
         state = lite0_timm_state_dict(read_state_dict(weights))
         state = {k: v for k, v in state.items() if not k.startswith("classifier.")}
         load_strict(backbone, state, weights)
-    return VisionEncoder(name=cfg.name, spec=spec, backbone=backbone, weights_file=weights)
+    return VisionEncoder(name=cfg.name, spec=spec, backbone=backbone, weights_file=weights, fold_for_inference=True)
