@@ -45,6 +45,15 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
         and r["protocol"]["compute_rule"] == "equal steps (3)"
     )
     assert records["expert"]["training"] is None
+    # the one-off stages are stage records: the collection, and one feature cache per camera set, built
+    # before the cells (each training found its cache: no other cache folder was made)
+    stages = book.stages()
+    assert [(s["stage"], s.get("variant")) for s in stages] == [
+        ("collection", None), ("feature-cache", "whole_body"), ("feature-cache", "top_down")
+    ]  # fmt: skip
+    assert stages[0]["episodes"] == 2 and stages[1]["episodes_built"] == 2 and stages[1]["cameras"] == 21
+    assert all(s["minutes"] >= 0 and s["machine"]["cpu"] for s in stages)
+    assert len([d for d in (tmp_path / "data" / "features").iterdir() if d.is_dir()]) == 2
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     trained = client.search_runs([client.get_experiment_by_name("panoptes-ablations-sweep").experiment_id])
@@ -66,6 +75,7 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     assert ablations.main(argv) == 0
     out = capsys.readouterr().out
     assert out.count(": skipped") == 4 and "all 4 cells are in the ledger" in out and "collecting" not in out
+    assert len(book.stages()) == 3  # nothing was collected or built again
 
     # --rerun: the cells run again; their finished training and evaluations are found on disk and reused.
     argv += ["--rerun", *cells]
@@ -103,6 +113,7 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     assert (
         "| top_down | " in from_ledger and "expert (upper bound)" in from_ledger and "whole_body/seed3" in from_ledger
     )
+    assert "## One-off stages, per machine" in from_ledger and "| feature-cache | variant top_down" in from_ledger
     # ... and a fresh checkout with the ledger and nothing else skips every cell.
     assert ablations.main(argv[: argv.index("--rerun")]) == 0
     assert capsys.readouterr().out.count(": skipped") == 4 and not (tmp_path / "data").exists()

@@ -96,3 +96,20 @@ def test_the_training_settings_bind_only_once_a_trained_cell_is_recorded(tmp_pat
         Ledger(root=tmp_path / "other").check_protocol(PROTOCOL) or Ledger(root=tmp_path / "other").check_protocol(
             {**PROTOCOL, "sim_task": "sweep-easy"}
         )
+
+
+def test_stage_records_append_and_a_broken_line_is_refused_by_file_and_line(tmp_path):
+    from panoptes.report.ledger import stage_record
+
+    book = Ledger(root=tmp_path)
+    book.add_stage(stage_record("collection", 12.345, task="sweep", episodes=64))
+    book.add_stage(stage_record("feature-cache", 20.0, variant="whole_body", cameras=21))
+    stages = book.stages()
+    assert [(s["stage"], s["minutes"]) for s in stages] == [("collection", 12.35), ("feature-cache", 20.0)]
+    assert stages[0]["episodes"] == 64 and stages[1]["machine"]["threads"] >= 1 and stages[1]["git"]["commit"]
+    with book.stages_path.open("a") as f:
+        f.write('{"stage": "collection"}\n')
+    with pytest.raises(LedgerError, match=r"stages.jsonl:3: the stage record has no schema, minutes"):
+        book.stages()
+    with pytest.raises(ValueError, match="needs"):
+        book.add_stage({"stage": "x"})

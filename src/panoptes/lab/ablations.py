@@ -284,9 +284,10 @@ def _said(record: dict[str, Any]) -> str:
     return train + ", ".join(f"{e['scenario']} {e['score_mean']:.3f}" for e in record["evals"])
 
 
-def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> int | None:
+def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path, book=None) -> int | None:
     """Collect the demonstrations (or the rest of them, after a stop) in this process, before any cell:
-    every cell trains on them. -> an exit code when stopped, else None."""
+    every cell trains on them; the stage's minutes go to ``book``'s stage records when given.
+    -> an exit code when stopped, else None."""
     from panoptes.data.writer import read_manifest
     from panoptes.sim.collect import CollectConfig, collect
 
@@ -298,6 +299,7 @@ def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> i
     first = 1 + max((int(e.get("info", {}).get("seed", -1)) for e in episodes), default=-1)
     print(f"collecting {args.episodes - have} {sim_task} demonstrations into {data} ({have} there already)")
     task_overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+    t = time.perf_counter()
     summary = collect(
         CollectConfig(task=sim_task, episodes=args.episodes - have, out=str(data), seed=first, width=args.size,
                       height=args.size, workers=args.workers, task_overrides=task_overrides,
@@ -307,6 +309,67 @@ def collect_if_missing(args: argparse.Namespace, sim_task: str, data: Path) -> i
         print(f"stopped by {signal_name(summary.signum)} during collection: the {summary.committed} completed "
               f"episode(s) are kept in {data}; run the same command again to collect the rest", file=sys.stderr)  # fmt: skip
         return exit_code(summary.signum)
+    if book is not None:
+        _stage(book, args, "collection", time.perf_counter() - t, task=sim_task, episodes=args.episodes - have,
+               first_seed=first, workers=args.workers, size=args.size)  # fmt: skip
+    return None
+
+
+def _stage(book, args: argparse.Namespace, stage: str, seconds: float, **what: Any) -> None:
+    from panoptes.report import ledger
+
+    path = book.add_stage(ledger.stage_record(stage, seconds / 60, **what))
+    said = ledger.commit_record(path, f"ledger: {args.task} matrix stage {stage}") if args.commit_records else ""
+    print(f"{stage}: {seconds / 60:.1f} min, recorded in {path}" + (f" ({said})" if said else ""), flush=True)
+
+
+def build_caches(args: argparse.Namespace, cells: list[CellSpec], book) -> None:
+    """The trained cells' feature caches, built here before any cell trains (whole_body, no_pose and
+    no_blink share the 21 cameras' cache; neck, head and top_down have their own), each build's minutes
+    a stage record. A cache already built is found and reused by its cell, so this costs seconds then;
+    without it, the first cell of each camera set would pay the build inside its run."""
+    import lightning.pytorch as pl
+
+    from panoptes.config import load_experiment
+    from panoptes.data.datamodule import DemoDataModule
+    from panoptes.policy.augment import CacheJitter
+    from panoptes.robot.registry import get_robot
+    from panoptes.training.system import PolicySystem
+
+    seen: set[str] = set()
+    for spec in cells:
+        if spec.seed is None or spec.variant in seen:
+            continue
+        seen.add(spec.variant)
+        cfg = load_experiment(spec.experiment, list(spec.overrides), profiles=[spec.profile] if spec.profile else [])
+        if not cfg.data.feature_cache:
+            continue
+        pl.seed_everything(cfg.train.seed, workers=True, verbose=False)  # as training does: the same encoder
+        robot = get_robot(cfg.robot)
+        system = PolicySystem(cfg, robot)
+        datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
+        t = time.perf_counter()
+        datamodule.setup("fit")
+        seconds, cache = time.perf_counter() - t, datamodule.feature_cache
+        if cache.built:
+            steps = sum(e.length for e in cache.episodes if e.episode_id in set(cache.built))
+            _stage(book, args, "feature-cache", seconds, variant=spec.variant, cameras=len(datamodule.camera_names),
+                   encoder=cfg.encoder.name, episodes_built=len(cache.built), episodes_reused=len(cache.reused),
+                   steps=steps, images_per_s=round(steps * len(datamodule.camera_names) / seconds, 1))  # fmt: skip
+        else:
+            print(f"feature cache of {spec.variant}: all {len(cache.reused)} episodes there already ({cache.path})")
+        del system, datamodule
+
+
+def _caches_or_stop(args: argparse.Namespace, cells: list[CellSpec], book) -> int | None:
+    try:
+        with handle_signals():
+            build_caches(args, cells, book)
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"stopped by {signal_name(signum)} while building the feature caches: the episodes already encoded "
+              "are kept; run the same command again to continue", file=sys.stderr)  # fmt: skip
+        return exit_code(signum)
     return None
 
 
@@ -378,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     demos: dict[str, Any] = {}
     if any(c.seed is not None for c in todo):  # the reference rows need no demonstrations
-        stopped = collect_if_missing(args, sim_task, data)
+        stopped = collect_if_missing(args, sim_task, data, book)
         if stopped is not None:
             return stopped
         demos = dataset_identity(data)
@@ -388,6 +451,9 @@ def main(argv: list[str] | None = None) -> int:
         if demos and (r["demonstrations"] or {}).get("trajectory_sha256") not in (None, demos["trajectory_sha256"]):
             print(f"warning: cell {r['cell']} of the ledger was trained on demonstrations with another trajectory hash "
                   f"({r['demonstrations']['trajectory_sha256'][:12]}); the report shows each cell's", file=sys.stderr)  # fmt: skip
+    if args.engine == "local":  # on Ray the cells build their caches where they run
+        if (stopped := _caches_or_stop(args, todo, book)) is not None:
+            return stopped
     engine = make_engine(args.engine, address=args.address, parallel=args.parallel, cpus=args.cell_cpus,
                          gpus=args.cell_gpus)  # fmt: skip
     print(f"{len(todo)} of {len(cells)} cells to run on {engine.describe()}; training rule: {cells[-1].compute_rule}")
@@ -447,7 +513,7 @@ def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
     from panoptes.data.identity import dataset_identity
     from panoptes.report import ledger
 
-    stopped = collect_if_missing(args, sim_task, data)
+    stopped = collect_if_missing(args, sim_task, data, book)
     if stopped is not None:
         return stopped
     demos = dataset_identity(data)
@@ -460,6 +526,8 @@ def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
     if args.episode_seconds is not None:
         overrides.append(f"closed_loop.task_overrides={{episode_seconds: {args.episode_seconds}}}")
     cfg = load_experiment(spec.experiment, overrides, profiles=[spec.profile] if spec.profile else [])
+    if (stopped := _caches_or_stop(args, [spec], book)) is not None:
+        return stopped
     print(f"budget pilot: whole_body seed 0, {args.pilot_steps} steps, {args.pilot_episodes} nominal episodes "
           f"every {args.pilot_every} steps (closed-loop seeds {cfg.closed_loop.seed}+k)")  # fmt: skip
     t = time.perf_counter()

@@ -16,6 +16,10 @@ enough to rebuild the whole table with no MLflow store and no checkpoint
 - the demonstrations: task, seeds, count, and a hash of their recorded joints and actions (and, apart,
   of their images);
 - per scenario, every evaluation episode's seed and score.
+
+Beside the cells, ``stages.jsonl`` holds one line per one-off stage a machine paid before its cells
+(collecting the demonstrations, building a feature cache): what it made, its minutes, the machine and
+the commit. Every machine that starts the matrix afresh pays them again; the report shows each.
 """
 
 from __future__ import annotations
@@ -36,6 +40,9 @@ from panoptes.errors import DataError
 SCHEMA = "panoptes.matrix-cell/1"
 CELLS = "cells"  # not a key: the records' folder inside the ledger
 PROTOCOL = "protocol.json"  # not a key: the ledger's protocol file
+STAGES = "stages.jsonl"  # not a key: the one-off stages' records, one JSON object per line
+STAGE_SCHEMA = "panoptes.matrix-stage/1"
+REQUIRED_STAGE = ("schema", "stage", "minutes", "machine", "git", "command", "date")
 REQUIRED = ("schema", "cell", "variant", "seed", "protocol", "training", "machine", "git", "command",
             "demonstrations", "evaluations", "date")  # fmt: skip
 REQUIRED_MACHINE = ("cpu", "amx_bf16", "cores", "threads", "feature_precision", "eval_precision", "torch")
@@ -100,6 +107,44 @@ class Ledger:
     def finished(self, cell: str) -> dict[str, Any] | None:
         p = self.path(cell)
         return read_record(p) if p.exists() else None
+
+    @property
+    def stages_path(self) -> Path:
+        return self.root / STAGES
+
+    def stages(self) -> list[dict[str, Any]]:
+        """Every stage record, in the order they were added; a broken line is refused by file and line."""
+        path = self.stages_path
+        if not path.exists():
+            return []
+        out = []
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise LedgerError(f"{path}:{n}: not valid JSON ({e.msg}); remove or repair that line") from None
+            missing = [k for k in REQUIRED_STAGE if not isinstance(record, dict) or k not in record]
+            if missing:
+                raise LedgerError(f"{path}:{n}: the stage record has no {', '.join(missing)}")
+            out.append(record)
+        return out
+
+    def add_stage(self, record: dict[str, Any]) -> Path:
+        """Append one stage record (the file is rewritten whole, atomically: a crash keeps the old one)."""
+        from panoptes.data.writer import atomic_write_text
+
+        missing = [k for k in REQUIRED_STAGE if k not in record]
+        if missing:
+            raise ValueError(f"a stage record needs {', '.join(missing)}")
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.stages_path
+        have = path.read_text() if path.exists() else ""
+        if have and not have.endswith("\n"):
+            have += "\n"
+        atomic_write_text(path, have + json.dumps(record) + "\n")
+        return path
 
     def write(self, record: dict[str, Any]) -> Path:
         check_record(record, self.path(record["cell"]))
@@ -269,6 +314,29 @@ def provenance_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def stage_record(stage: str, minutes: float, **what: Any) -> dict[str, Any]:
+    """A one-off stage's record for ``Ledger.add_stage``: ``what`` says what it made (counts, sizes)."""
+    import torch
+
+    return {"schema": STAGE_SCHEMA, "stage": stage, "minutes": round(float(minutes), 2), **what,
+            "machine": machine(threads=torch.get_num_threads(), feature_precision="fp32", eval_precision="fp32"),
+            "git": git_state(Path(__file__).parent), "command": command_line(), "date": now()}  # fmt: skip
+
+
+def stages_table(stages: list[dict[str, Any]]) -> str:
+    """What each machine paid before its cells: one row per stage record."""
+    known = set(REQUIRED_STAGE) | {"python"}
+    lines = ["| date | stage | what | minutes | CPU | AMX | threads | commit |", "|---|" + "---|" * 7]
+    for r in stages:
+        m = r["machine"]
+        what = ", ".join(f"{k} {v}" for k, v in r.items() if k not in known)
+        lines.append(
+            f"| {r['date'][:16].replace('T', ' ')} | {r['stage']} | {what} | {r['minutes']:.1f} | {m.get('cpu')} | "
+            f"{'yes' if m.get('amx_bf16') else 'no'} | {m.get('threads')} | {r['git']['commit'][:8]} |"
+        )
+    return "\n".join(lines)
+
+
 def write_ledger_report(root: str | Path, out_dir: str | Path) -> dict[str, Path]:
     """``panoptes report --ledger ROOT``: the matrix table (Markdown, PNG) from the records alone."""
     from panoptes.report.render import bar_chart, markdown
@@ -295,6 +363,10 @@ def write_ledger_report(root: str | Path, out_dir: str | Path) -> dict[str, Path
         written[task] = bar_chart([e.run for e in episodes], out / f"{task}.png", task, episodes)
         text.append(f"![{task}]({task}.png)\n")
     text += ["## Provenance of every cell", "", provenance_table(records), ""]
+    if stages := book.stages():
+        text += ["## One-off stages, per machine", "",
+                 "What each machine paid before its cells (collection, feature caches): a fresh machine pays them "
+                 "again, a machine that kept its data folder does not.", "", stages_table(stages), ""]  # fmt: skip
     md = out / "report.md"
     md.write_text("\n".join(text))
     return {"markdown": md, **written}
