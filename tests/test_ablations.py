@@ -126,6 +126,8 @@ def test_the_default_protocol():
     cells = ablations.plan(args, "sweep", ablations.Path("data/x"))
     trained = [c for c in cells if c.seed is not None]
     assert len(trained) == 7 * 3 and [c.variant for c in cells[:2]] == ["expert", "do-nothing"]
+    # seed by seed: every row's first run comes before any row's second
+    assert [c.seed for c in trained] == [0] * 7 + [1] * 7 + [2] * 7 and trained[0].variant == "whole_body"
     assert {c.sim_task for c in cells} == {"sweep"} and {c.eval_seed for c in cells} == {100_000}
     assert all(f"train.max_steps={ablations.DEFAULT_STEPS}" in c.overrides for c in trained)
     assert all(c.mlflow_uri.startswith("sqlite:////") for c in cells)  # absolute: a worker may run elsewhere

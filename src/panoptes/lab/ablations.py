@@ -161,7 +161,9 @@ def _rule(args: argparse.Namespace) -> tuple[str, list[str]]:
 
 
 def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
-    """The matrix's cells: the reference rows first (cheap), then every (variant, seed)."""
+    """The matrix's cells: the reference rows first (cheap), then every (variant, seed), seed by seed:
+    every variant's first seed before any variant's second, so a matrix stopped part-way (a machine
+    that did not last) has already given one run of every row."""
     variants = args.variants or VARIANTS[args.task]
     unknown = sorted(set(variants) - set(VARIANTS[args.task]))
     if unknown:
@@ -174,8 +176,8 @@ def plan(args: argparse.Namespace, sim_task: str, data: Path) -> list[CellSpec]:
                   eval_seed=args.eval_seed, size=args.size, out=out, mlflow_uri=uri, compute_rule=rule,
                   task_overrides={} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds})  # fmt: skip
     cells = [CellSpec(variant=ref, seed=None, experiment=None, **common) for ref in REFERENCES]
-    for variant in variants:
-        for seed in args.seeds:
+    for seed in args.seeds:
+        for variant in variants:
             overrides = (f"task={sim_task}", f"data.path={data.resolve()}", f"train.seed={seed}", f"tracking.uri={uri}",
                          f"tracking.experiment=panoptes-ablations-{args.task}", f"output_dir={out}/runs",
                          "train.progress_bar=false", f"data.feature_precision={PINNED_PRECISION}", *budget,
