@@ -412,7 +412,7 @@ def _in_ledger(record: dict[str, Any], path: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     from panoptes.data.identity import dataset_identity
     from panoptes.lab.matrix import make_engine
-    from panoptes.report.ledger import Ledger, commit_record
+    from panoptes.report.ledger import PROTOCOL, Ledger, commit_record
 
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -429,8 +429,14 @@ def main(argv: list[str] | None = None) -> int:
     proto = protocol(args, sim_task)
     if args.pilot:  # before the budget exists: the pilot's record names its own steps
         return pilot(args, sim_task, data, book)
-    if said := book.check_protocol(proto):
-        print(said)
+    fresh = book.protocol() is None
+    if (said := book.check_protocol(proto)) or fresh:
+        if said:
+            print(said)
+        if args.commit_records:  # the next machine must read the protocol these cells run under
+            print(
+                f"{book.root / PROTOCOL}: {commit_record(book.root / PROTOCOL, f'ledger: {args.task} matrix protocol')}"
+            )
     todo = []
     for c in cells:
         have = None if c.name in args.rerun else book.finished(c.name)
