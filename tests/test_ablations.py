@@ -5,6 +5,7 @@ Markdown table and the bar chart."""
 from __future__ import annotations
 
 import mlflow
+import pytest
 
 from panoptes.lab import ablations
 from panoptes.report.ledger import Ledger, write_ledger_report
@@ -119,8 +120,8 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     assert capsys.readouterr().out.count(": skipped") == 4 and not (tmp_path / "data").exists()
 
 
-def test_the_default_protocol():
-    args = ablations.parse_args([])
+def test_the_default_protocol(tmp_path):
+    args = ablations.parse_args(["--ledger", str(tmp_path)])  # a ledger without a pilot: the default budget
     assert args.seeds == [0, 1, 2] and args.eval_episodes == 10 and args.scenarios == ["nominal", "camera-dropout"]
     assert args.engine == "ray" and args.parallel == 1 and args.minutes is None
     cells = ablations.plan(args, "sweep", ablations.Path("data/x"))
@@ -144,3 +145,13 @@ def test_a_stopped_collection_continues_with_the_next_seeds(tmp_path, capsys):
     assert "collecting 1 sweep-easy demonstrations into" in capsys.readouterr().out.splitlines()[-1]
     assert [e["info"]["seed"] for e in read_manifest(data)["episodes"]] == [0, 1]
     assert ablations.collect_if_missing(ablations.parse_args(argv), "sweep-easy", data) is None  # nothing to do
+
+
+def test_the_budget_defaults_to_the_pilots_choice(tmp_path):
+    (tmp_path / "pilot.json").write_text('{"choice": {"steps": 1200}}')
+    args = ablations.parse_args(["--ledger", str(tmp_path)])
+    assert args.steps == 1200 and "budget pilot" in args.steps_from
+    assert ablations.parse_args(["--ledger", str(tmp_path), "--steps", "50"]).steps == 50
+    (tmp_path / "pilot.json").write_text("{}")
+    with pytest.raises(ablations.ConfigError, match="pilot.json: no readable choice.steps"):
+        ablations.parse_args(["--ledger", str(tmp_path)])

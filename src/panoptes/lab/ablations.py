@@ -97,7 +97,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=64, help="demonstrations to collect when the dataset is missing")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per cell and scenario")
     p.add_argument("--eval-seed", type=int, default=100_000, help="episode k of every cell uses this + k (paired)")
-    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="training steps per run (equal-steps rule)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="training steps per run (equal-steps rule); default: the budget the ledger's pilot chose "
+                        f"(<ledger>/pilot.json), else {DEFAULT_STEPS}")  # fmt: skip
     p.add_argument("--minutes", type=float, default=None,
                    help="equal wall-clock instead: this many minutes per run (the epoch cap still applies)")  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="collection processes")
@@ -136,7 +138,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--pilot-steps", type=int, default=4800)
     p.add_argument("--pilot-episodes", type=int, default=10, help="nominal episodes per pilot evaluation")
     p.add_argument("overrides", nargs="*", help="training overrides for every run, e.g. train.accelerator=gpu")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    args.steps_from = "--steps"
+    if args.steps is None:
+        args.steps, args.steps_from = pilot_budget(ledger_dir(args))
+    return args
+
+
+def pilot_budget(ledger: Path) -> tuple[int, str]:
+    """The training budget when ``--steps`` is not given: the one the ledger's budget pilot chose, else
+    ``DEFAULT_STEPS``. -> (steps, where it came from)."""
+    path = ledger / "pilot.json"
+    if not path.exists():
+        return DEFAULT_STEPS, "the default"
+    try:
+        return int(json.loads(path.read_text())["choice"]["steps"]), f"the budget pilot ({path})"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(
+            f"{path}: no readable choice.steps ({type(e).__name__}: {e}); repair it, or give --steps"
+        ) from None
 
 
 def ledger_dir(args: argparse.Namespace) -> Path:
@@ -464,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
             return stopped
     engine = make_engine(args.engine, address=args.address, parallel=args.parallel, cpus=args.cell_cpus,
                          gpus=args.cell_gpus)  # fmt: skip
-    print(f"{len(todo)} of {len(cells)} cells to run on {engine.describe()}; training rule: {cells[-1].compute_rule}")
+    print(f"{len(todo)} of {len(cells)} cells to run on {engine.describe()}; training rule: {cells[-1].compute_rule}"
+          + ("" if args.minutes is not None else f", from {args.steps_from}"))  # fmt: skip
     by_name = {c.name: c for c in todo}
     t0, records = time.perf_counter(), []
     try:
