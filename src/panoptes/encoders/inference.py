@@ -4,8 +4,8 @@ and activations in channels-last layout.
 A frozen encoder's batch norm is a fixed affine map, so it folds into the convolution before it
 (``w * g / sqrt(var + eps)``, ``beta + (b - mean) * g / sqrt(var + eps)``) and its pass over the
 activations disappears; channels-last lets oneDNN run the depthwise convolutions without layout
-changes. Measured on EfficientNet-Lite0 at 96 px on two AVX2 cores: the two together ran about twice
-as fast as the eager network (``panoptes bench encoder --baseline`` prints the figures for a machine).
+changes. ``panoptes bench encoder --baseline`` measures the copy against the eager network on a
+machine; docs/results.md keeps the figures.
 
 The copy is built from the encoder's own modules and checked against them on one random batch before
 it is used; where the network's structure hides a pair (a norm that does not directly follow its

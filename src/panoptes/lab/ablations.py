@@ -353,10 +353,8 @@ def build_caches(args: argparse.Namespace, cells: list[CellSpec], book) -> None:
     import lightning.pytorch as pl
 
     from panoptes.config import load_experiment
-    from panoptes.data.datamodule import DemoDataModule
-    from panoptes.policy.augment import CacheJitter
     from panoptes.robot.registry import get_robot
-    from panoptes.training.system import PolicySystem
+    from panoptes.training.fit import system_and_data
 
     seen: set[str] = set()
     for spec in cells:
@@ -367,14 +365,13 @@ def build_caches(args: argparse.Namespace, cells: list[CellSpec], book) -> None:
         if not cfg.data.feature_cache:
             continue
         pl.seed_everything(cfg.train.seed, workers=True, verbose=False)  # as training does: the same encoder
-        robot = get_robot(cfg.robot)
-        system = PolicySystem(cfg, robot)
-        datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
+        system, datamodule = system_and_data(cfg, get_robot(cfg.robot))
         t = time.perf_counter()
         datamodule.setup("fit")
         seconds, cache = time.perf_counter() - t, datamodule.feature_cache
         if cache.built:
-            steps = sum(e.length for e in cache.episodes if e.episode_id in set(cache.built))
+            built = set(cache.built)
+            steps = sum(e.length for e in cache.episodes if e.episode_id in built)
             _stage(book, args, "feature-cache", seconds, variant=spec.variant, cameras=len(datamodule.camera_names),
                    encoder=cfg.encoder.name, episodes_built=len(cache.built), episodes_reused=len(cache.reused),
                    steps=steps, images_per_s=round(steps * len(datamodule.camera_names) / seconds, 1))  # fmt: skip

@@ -165,6 +165,18 @@ def train(
             del os.environ[RUN_DIR_ENV]  # the next train() in this process is a new run
 
 
+def system_and_data(cfg: ExperimentConfig, robot):
+    """The training system and its datamodule, as every fit builds them: the datamodule's feature cache
+    runs the policy's own frozen encoder with the policy's cache jitter, so anything that builds a cache
+    ahead of a fit (the matrix, the benchmarks) must build it through here to get the same cache key."""
+    from panoptes.data.datamodule import DemoDataModule
+    from panoptes.policy.augment import CacheJitter
+    from panoptes.training.system import PolicySystem
+
+    system = PolicySystem(cfg, robot)
+    return system, DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
+
+
 def lock_run_dir(run_dir: Path) -> FolderLock:
     """One process trains a run folder: a second (``--resume`` while it runs, or two resumes at once)
     would log every step twice into the same MLflow run and race on its checkpoints."""
@@ -190,13 +202,10 @@ def _train(
     from lightning.pytorch.callbacks import TQDMProgressBar
 
     from panoptes import signals
-    from panoptes.data.datamodule import DemoDataModule
-    from panoptes.policy.augment import CacheJitter
     from panoptes.training import resume as resuming
     from panoptes.training import tracking
     from panoptes.training.callbacks import panoptes_callbacks
     from panoptes.training.ema import PowerEMA
-    from panoptes.training.system import PolicySystem
 
     resume = resume_from is not None
     config_file = run_dir / "config.yaml"
@@ -206,8 +215,7 @@ def _train(
         with on_path(run_dir, "write config.yaml in"):
             (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
-    system = PolicySystem(cfg, robot)
-    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
+    system, datamodule = system_and_data(cfg, robot)
     datamodule.setup("fit")
     system.set_stats(datamodule.stats)
 

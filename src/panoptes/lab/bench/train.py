@@ -117,16 +117,12 @@ def _cfg(experiment, overrides, weights, data, cache_dir, batch, num_workers, fe
 def _system_and_data(cfg):
     import torch
 
-    from panoptes.data.datamodule import DemoDataModule
-    from panoptes.policy.augment import CacheJitter
     from panoptes.robot.registry import get_robot
-    from panoptes.training.system import PolicySystem
+    from panoptes.training.fit import system_and_data
 
     robot = get_robot(cfg.robot)
     torch.manual_seed(0)  # the same random encoder in every process: the cache key matches
-    system = PolicySystem(cfg, robot)
-    datamodule = DemoDataModule(cfg, robot, encoder=system.policy.encoder, jitter=CacheJitter(cfg.jitter))
-    return system, datamodule
+    return system_and_data(cfg, robot)
 
 
 def build_cache(*, jitter_variants: int, **common: Any) -> dict[str, Any]:
