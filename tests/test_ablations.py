@@ -4,6 +4,8 @@ Markdown table and the bar chart."""
 
 from __future__ import annotations
 
+import json
+
 import mlflow
 import pytest
 
@@ -70,6 +72,13 @@ def test_ablations_train_evaluate_and_report(tmp_path, capsys):
     ids = {r.info.run_id for r in trained}  # each evaluation names its training run; reference rows none
     assert {r.data.tags.get("panoptes.train_run") for r in evals} == {None, *ids}
     n_evals = len(evals)
+    # with each cell, the row videos and the results page beside the ledger are brought up to date
+    index = json.loads((tmp_path / "ledger" / "videos" / "index.json").read_text())["rows"]
+    assert sorted(index) == ["do-nothing", "expert", "top_down", "whole_body"]
+    assert all("bytes" in e and e["bytes"] < 1_000_000 for row in index.values() for e in row.values())
+    assert index["whole_body"]["best"]["source"] == "the cell's evaluation"
+    page = (tmp_path / "ledger.md").read_text()
+    assert "whole_body-best.mp4" in page and (tmp_path / "ledger.html").exists() and (tmp_path / "ledger.png").exists()
 
     # Run again: every cell is in the ledger, skipped and said so, before anything is collected.
     capsys.readouterr()

@@ -91,6 +91,26 @@ def test_the_results_page_is_what_the_records_generate():
     assert page == records.render(recs), "docs/results.md is stale: run `make results` and commit it"
 
 
+MATRIX = "docs/results/sweep-matrix"
+
+
+def test_the_sweep_matrix_page_is_what_its_ledger_gives(tmp_path, monkeypatch):
+    """docs/results/sweep-matrix.md and .html are ``panoptes report --ledger docs/results/sweep-matrix``:
+    rebuilt from a copy of the ledger they come out byte for byte the same."""
+    import shutil
+
+    from panoptes.report.ledger import write_ledger_report
+
+    shutil.copytree(ROOT / MATRIX, tmp_path / MATRIX)
+    monkeypatch.chdir(tmp_path)
+    written = write_ledger_report(Path(MATRIX))
+    for what in ("markdown", "html"):
+        committed = ROOT / written[what]
+        assert written[what].read_text() == committed.read_text(), (
+            f"{committed.relative_to(ROOT)} is not what its ledger gives: run `panoptes report --ledger {MATRIX}`"
+        )
+
+
 @pytest.mark.parametrize("doc", ["README.md", "docs/lessons.md", "docs/ablation-cost.md", "docs/benchmarks.md"])
 def test_every_figure_the_docs_give_is_a_record(doc):
     recs = records.read_all(ROOT / "docs" / "results")

@@ -420,6 +420,24 @@ def _demonstrations(demos: dict[str, Any]) -> dict[str, Any]:
     return {k: demos.get(k) for k in ("task", "count", "seeds", "trajectory_sha256", "images_sha256")}
 
 
+def results_page(book, eval_root: Path) -> list[Path]:
+    """After a cell is recorded: the row videos (``panoptes.report.row_videos``) and the results page
+    (``<ledger>.md``, ``.png``, ``.html`` beside the ledger) brought up to date. A failure here is
+    reported and leaves the record as it is. -> the files to commit with the record."""
+    from panoptes.report import row_videos
+    from panoptes.report.ledger import write_ledger_report
+
+    try:
+        changed = row_videos.update(book, eval_root)
+        page = write_ledger_report(book.root)
+    except Exception as e:  # the cell is recorded: a page that could not be made is made by the next cell
+        print(f"warning: the results page of {book.root} was not brought up to date ({type(e).__name__}: {e}); "
+              f"the record is kept; to retry: panoptes report --ledger {book.root} --videos-from "
+              f"{eval_root.parent}", file=sys.stderr)  # fmt: skip
+        return []
+    return [*changed, *page.values()]
+
+
 def _in_ledger(record: dict[str, Any], path: Path) -> str:
     m = record["machine"]
     return (f"cell {record['cell']}: in the ledger ({path}; {record['date'][:10]}, {m['cpu']}, commit "
@@ -490,8 +508,9 @@ def main(argv: list[str] | None = None) -> int:
             for result in engine.run(run_cell, todo):
                 records.append(result)
                 path = book.write(build_record(result, by_name[result["cell"]], proto, demos))
+                more = results_page(book, Path(by_name[result["cell"]].out) / "eval")
                 said = (
-                    commit_record(path, f"ledger: {args.task} matrix cell {result['cell']}")
+                    commit_record(path, f"ledger: {args.task} matrix cell {result['cell']}", *more)
                     if args.commit_records
                     else ""
                 )

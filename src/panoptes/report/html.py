@@ -108,6 +108,22 @@ e.addEventListener('error',function(){step(false)});}});});
 """
 
 
+def _table(task: str, eps: list[RunEpisodes], ui: str | None) -> str:
+    """One task's results table: a row per variant, a column per scenario."""
+    variants = _order([e.run.variant for e in eps], REFERENCE_FIRST, REFERENCE_LAST)
+    scenarios = _order([e.run.scenario for e in eps], known=SCENARIO_ORDER)
+    rows = ["<tr><th>variant</th>" + "".join(f"<th>{html.escape(s)}</th>" for s in scenarios) + "</tr>"]
+    for v in variants:
+        cells = []
+        for s in scenarios:
+            mine = [e for e in eps if e.run.variant == v and e.run.scenario == s]
+            base = [e for e in eps if e.run.variant == BASELINE and e.run.scenario == s]
+            paired = base and v != BASELINE and v not in REFERENCE_FIRST + REFERENCE_LAST
+            cells.append(_cell(mine, base if paired else None, ui))
+        rows.append(f"<tr><th>{html.escape(v)}</th>{''.join(cells)}</tr>")
+    return f'<table class=results data-task="{html.escape(task)}">{"".join(rows)}</table>'
+
+
 def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "http://127.0.0.1:5000") -> Path:
     """Write the page to ``out`` and return its path. ``ui``: the MLflow UI the run links point to."""
     runs = read_runs(uri, experiment)
@@ -124,18 +140,8 @@ def write_html(uri: str, experiment: str, out: str | Path, *, ui: str | None = "
         for task in sorted({r.task for r in runs}):
             eps = [e for e in episodes if e.run.task == task]
             variants = _order([e.run.variant for e in eps], REFERENCE_FIRST, REFERENCE_LAST)
-            scenarios = _order([e.run.scenario for e in eps], known=SCENARIO_ORDER)
             body.append(f"<h2>{html.escape(task)}</h2>")
-            rows = ["<tr><th>variant</th>" + "".join(f"<th>{html.escape(s)}</th>" for s in scenarios) + "</tr>"]
-            for v in variants:
-                cells = []
-                for s in scenarios:
-                    mine = [e for e in eps if e.run.variant == v and e.run.scenario == s]
-                    base = [e for e in eps if e.run.variant == BASELINE and e.run.scenario == s]
-                    paired = base and v != BASELINE and v not in REFERENCE_FIRST + REFERENCE_LAST
-                    cells.append(_cell(mine, base if paired else None, ui))
-                rows.append(f"<tr><th>{html.escape(v)}</th>{''.join(cells)}</tr>")
-            body.append(f'<table class=results data-task="{html.escape(task)}">{"".join(rows)}</table>')
+            body.append(_table(task, eps, ui))
             png = bar_chart(runs, Path(tmp) / f"{task}.png", task, eps)
             body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{_data_uri(png, "image/png")}">')
             body.append("<h3>Best and worst episode of each variant</h3>")
@@ -166,3 +172,56 @@ def browser_check(page: str | Path, screenshot: str | Path, chromium: str = "chr
     ok = re.search(r'data-videos-ok="(\d+)"', dom)
     return {"screenshot": Path(screenshot), "videos": dom.count("<video"), "videos_ok": int(ok.group(1)) if ok else 0,
             "dom": dom}  # fmt: skip
+
+
+def write_ledger_html(book, out: str | Path, episodes: list[RunEpisodes], videos: dict, comparisons: list) -> Path:
+    """The page ``panoptes report --ledger`` writes beside its Markdown: the table, the bar chart, the
+    paper's comparisons and each row's best and worst episode. Unlike the MLflow page it links the
+    ledger's videos (``<ledger>/videos/``) by relative path instead of inlining them, so the page
+    stays small enough to commit; it opens wherever the ledger folder sits beside it. It holds no
+    date or path of the machine that built it: the same ledger gives the same page."""
+    import os
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(book.root, out.parent)
+    body = [f"<h1>Ablation matrix (from the ledger)</h1><p>Ledger <code>{html.escape(rel)}/</code>. Scores in %: "
+            "mean over the runs and their episodes, with a 95 % t interval over the training seeds and the shared "
+            "evaluation scenes (<code>panoptes.report.stats</code>).</p>"]  # fmt: skip
+    for task in sorted({e.run.task for e in episodes}):
+        eps = [e for e in episodes if e.run.task == task]
+        body.append(f"<h2>{html.escape(task)}</h2>")
+        body.append(_table(task, eps, None))
+        png = out.with_suffix(".png") if out.with_suffix(".png").exists() else out.with_name(f"{out.stem}-{task}.png")
+        body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{html.escape(png.name)}">')
+    if comparisons:
+        rows = "".join(
+            f"<tr><td>whole_body &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"
+            f"<td>{100 * c['difference'].mean:+.1f} <span class=ci>[{100 * c['difference'].low:+.1f}, "
+            f"{100 * c['difference'].high:+.1f}]</span></td><td>{c['runs'][0]} vs {c['runs'][1]}</td>"
+            f"<td>{html.escape(c['verdict'])}</td></tr>"
+            for c in comparisons
+        )
+        body.append("<h2>The paper's comparisons</h2><table class=comparisons><tr><th>comparison</th><th>scenario</th>"
+                    f"<th>whole_body − variant (pp)</th><th>runs</th><th>verdict</th></tr>{rows}</table>")  # fmt: skip
+    body.append("<h2>Best and worst episode of each row</h2>")
+    if not videos:
+        body.append("<p class=novideo>No row videos in the ledger yet.</p>")
+    for variant, entries in videos.items():
+        figures = []
+        for label, e in entries.items():
+            caption = (f"{label}{' and worst' if e.get('both') else ''}: {html.escape(e['cell'])}, "
+                       f"{html.escape(e['scenario'])}, episode seed {e['episode_seed']}, score {e['score']:.2f}")  # fmt: skip
+            if "missing" in e:
+                figures.append(f"<figure><figcaption>{caption}: missing ({html.escape(e['missing'])})</figcaption>"
+                               "</figure>")  # fmt: skip
+                continue
+            src = html.escape(f"{rel}/videos/{e['file']}")
+            figures.append(f'<figure><video controls muted loop playsinline preload="metadata" src="{src}"></video>'
+                           f"<figcaption>{caption}</figcaption></figure>")  # fmt: skip
+        body.append(f"<div class=variant><h3>{html.escape(variant)}</h3>{''.join(figures)}</div>")
+    page = (f"<!doctype html><html><head><meta charset=utf-8><title>panoptes ablation matrix</title>"
+            f"<style>{STYLE}</style></head><body>{''.join(body)}<p id=status>videos not checked (scripts off)</p>"
+            f"<script>{SCRIPT}</script></body></html>")  # fmt: skip
+    out.write_text(page, encoding="utf-8")
+    return out

@@ -246,14 +246,15 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def commit_record(path: Path, message: str) -> str:
-    """``git commit --only`` of one record (other staged changes stay staged). -> what git said."""
+def commit_record(path: Path, message: str, *more: Path) -> str:
+    """``git commit --only`` of one record and ``more`` files that go with it (other staged changes stay
+    staged; a file in ``more`` that no longer exists is committed as removed). -> what git said."""
     where = path.parent
     top = subprocess.run(["git", "-C", str(where), "rev-parse", "--show-toplevel"], capture_output=True, text=True)
     if top.returncode:
         return f"not committed: {path} is not in a git repository"
-    rel = os.path.relpath(path, top.stdout.strip())
-    for cmd in (["add", "--", rel], ["commit", "-q", "--only", "-m", message, "--", rel]):
+    rels = [os.path.relpath(p, top.stdout.strip()) for p in (path, *more)]
+    for cmd in (["add", "-A", "--", *rels], ["commit", "-q", "--only", "-m", message, "--", *rels]):
         r = subprocess.run(["git", "-C", top.stdout.strip(), *cmd], capture_output=True, text=True)
         if r.returncode:
             return f"not committed ({' '.join(cmd[:1])}: {(r.stderr or r.stdout).strip()})"
@@ -337,8 +338,79 @@ def stages_table(stages: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def write_ledger_report(root: str | Path, out_dir: str | Path) -> dict[str, Path]:
-    """``panoptes report --ledger ROOT``: the matrix table (Markdown, PNG) from the records alone."""
+PAPER_CLAIM = "whole_body"  # the paper's sweep: whole-body "outperforming all baselines"
+NOT_RUN = "not-run.json"  # not a key: {variant: why its row was not run}, written by whoever decided it
+
+
+def comparisons(episodes) -> list[dict[str, Any]]:
+    """The paper's comparisons, one per learned row and scenario: whole_body − X on the shared episode
+    seeds with its 95 % interval, and what it says. A verdict needs at least 2 training runs a side
+    (else the training-seed spread is not measured): *holds* when the interval is above 0, *reversed*
+    when below, *not resolved* when it holds 0."""
+    from panoptes.report.render import REFERENCE_FIRST, REFERENCE_LAST, SCENARIO_ORDER, _order, _runs
+    from panoptes.report.stats import Method, paired_difference
+
+    rows = _order([e.run.variant for e in episodes], REFERENCE_FIRST, REFERENCE_LAST)
+    scenarios = _order([e.run.scenario for e in episodes], known=SCENARIO_ORDER)
+    out = []
+    for v in rows:
+        if v in (PAPER_CLAIM, *REFERENCE_FIRST, *REFERENCE_LAST):
+            continue
+        for s in scenarios:
+            mine = [e for e in episodes if e.run.variant == v and e.run.scenario == s]
+            base = [e for e in episodes if e.run.variant == PAPER_CLAIM and e.run.scenario == s]
+            d = paired_difference(_runs(base)[0], _runs(mine)[0]) if mine and base else None
+            if d is None:
+                continue
+            if min(len(mine), len(base)) < 2 or d.method in (Method.EPISODES, Method.NONE):
+                verdict = "not judged: one training run a side, its seed spread unmeasured"
+            elif d.low > 0:
+                verdict = "holds"
+            elif d.high < 0:
+                verdict = "reversed"
+            else:
+                verdict = "not resolved (the interval holds 0)"
+            out.append({"variant": v, "scenario": s, "difference": d, "runs": (len(base), len(mine)),
+                        "verdict": verdict})  # fmt: skip
+    return out
+
+
+def comparisons_table(rows: list[dict[str, Any]]) -> str:
+    lines = [f"| comparison | scenario | {PAPER_CLAIM} − variant (pp) | runs | seeds | verdict |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in rows:
+        d = c["difference"]
+        lines.append(f"| {PAPER_CLAIM} > {c['variant']} | {c['scenario']} | {100 * d.mean:+.1f} "
+                     f"[{100 * d.low:+.1f}, {100 * d.high:+.1f}] | {c['runs'][0]} vs {c['runs'][1]} | "
+                     f"{d.n_episodes} | {c['verdict']} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def commits_summary(records: list[dict[str, Any]]) -> str:
+    """``abcdef12 (4 cells), 12345678 (2 cells, one dirty)``: the commits the cells ran at."""
+    counts: dict[str, list[bool]] = {}
+    for r in sorted(records, key=lambda r: r["date"]):
+        counts.setdefault(r["git"]["commit"][:8], []).append(bool(r["git"].get("dirty")))
+    return ", ".join(f"`{c}` ({len(d)} cell{'s' * (len(d) != 1)}" + (f", {sum(d)} with uncommitted edits" if any(d)
+                     else "") + ")" for c, d in counts.items())  # fmt: skip
+
+
+def not_run(book: Ledger) -> dict[str, str]:
+    path = book.root / NOT_RUN
+    if not path.exists():
+        return {}
+    data = _read_json(path)
+    if not isinstance(data, dict) or not all(isinstance(v, str) for v in data.values()):
+        raise LedgerError(f"{path}: must map each row that was not run to the reason, as text")
+    return data
+
+
+def write_ledger_report(root: str | Path, out_dir: str | Path | None = None, *, html: bool = True) -> dict[str, Path]:
+    """``panoptes report --ledger ROOT``: the matrix's results from its records alone, as
+    ``OUT/<ledger name>.md`` with its bar chart (PNG) and an HTML page showing each row's best and
+    worst episode (``panoptes.report.row_videos``). ``out_dir`` defaults to the ledger's parent folder,
+    so ``docs/results/sweep-matrix`` gives ``docs/results/sweep-matrix.md``. Nothing in it depends on
+    the day it is built: the same ledger always gives the same files."""
     from panoptes.report.render import bar_chart, markdown
 
     book = Ledger(root=Path(root))
@@ -346,27 +418,69 @@ def write_ledger_report(root: str | Path, out_dir: str | Path) -> dict[str, Path
     if not records:
         raise LedgerError(f"{book.cells_dir}: no cell records; run the matrix first (make ablations)")
     episodes = episodes_from_records(records)
-    out = Path(out_dir)
+    out = Path(out_dir) if out_dir is not None else book.root.parent
     out.mkdir(parents=True, exist_ok=True)
+    name = book.root.resolve().name
     written: dict[str, Path] = {}
+    dates = sorted(r["date"][:10] for r in records)
+    rel = os.path.relpath(book.root, out)
+    cmd = f"panoptes report --ledger {book.root}" + ("" if out_dir is None else f" --out {out}")
+    learned = [r for r in records if r["seed"] is not None]
     text = [
-        "# Ablation matrix results (from the ledger)",
+        f"# Ablation matrix: {', '.join(sorted({e.run.task for e in episodes}))}",
         "",
-        f"Ledger: `{book.root}`, {len(records)} cell records.",
+        f"Built from the results ledger [`{rel}/`]({rel}/) alone ({len(records)} cell records: {len(learned)} "
+        f"trained cells and {len(records) - len(learned)} reference rows), made between {dates[0]} and "
+        f"{dates[-1]}. Cells ran at commits {commits_summary(records)}. Rebuild it with `{cmd}`.",
         "",
     ]
     proto = book.protocol()
     if proto:
         text += ["Protocol: " + ", ".join(f"{k} = {v}" for k, v in proto.items()), ""]
+    pilot = book.root / "pilot.json"
+    if pilot.exists():
+        text += [f"The training budget was chosen once, on {PAPER_CLAIM} alone, by the budget pilot "
+                 f"([`pilot.json`]({rel}/pilot.json)), and every row trains for it.", ""]  # fmt: skip
+    if skipped := not_run(book):
+        text += ["Rows not run: " + "; ".join(f"**{v}**: {why}" for v, why in sorted(skipped.items())), ""]
     text.append(markdown(episodes))
-    for task in sorted({e.run.task for e in episodes}):
-        written[task] = bar_chart([e.run for e in episodes], out / f"{task}.png", task, episodes)
-        text.append(f"![{task}]({task}.png)\n")
+    tasks = sorted({e.run.task for e in episodes})
+    for task in tasks:
+        png = out / (f"{name}.png" if len(tasks) == 1 else f"{name}-{task}.png")
+        written[task] = bar_chart([e.run for e in episodes], png, task, episodes)
+        text.append(f"![{task}]({png.name})\n")
+    if rows := comparisons(episodes):
+        text += ["## The paper's comparisons", "",
+                 f"The paper finds {PAPER_CLAIM} above every baseline on the sweep. Each row below is {PAPER_CLAIM} "
+                 "minus the variant on the evaluation seeds both have, with the report's 95 % interval over the "
+                 "training seeds and the scenes.", "", comparisons_table(rows), ""]  # fmt: skip
+    from panoptes.report import row_videos
+
+    index = row_videos.read_index(book).get("rows", {})
+    if index:
+        text += ["## Best and worst episode of each row", "", "| row | episode | cell | scenario | episode seed | "
+                 "score | video |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for variant, entries in index.items():
+            for label, e in entries.items():
+                shown = (
+                    f"[{e['file']}]({rel}/{row_videos.VIDEOS}/{e['file']})"
+                    if "missing" not in e
+                    else f"missing: {e['missing']}"
+                )
+                both = " (and worst: every episode scores the same)" if e.get("both") else ""
+                text.append(f"| {variant} | {label}{both} | {e['cell']} | {e['scenario']} | {e['episode_seed']} | "
+                            f"{e['score']:.3f} | {shown} |")  # fmt: skip
+        text.append("")
     text += ["## Provenance of every cell", "", provenance_table(records), ""]
     if stages := book.stages():
         text += ["## One-off stages, per machine", "",
                  "What each machine paid before its cells (collection, feature caches): a fresh machine pays them "
                  "again, a machine that kept its data folder does not.", "", stages_table(stages), ""]  # fmt: skip
-    md = out / "report.md"
+    md = out / f"{name}.md"
     md.write_text("\n".join(text))
-    return {"markdown": md, **written}
+    written = {"markdown": md, **written}
+    if html:
+        from panoptes.report.html import write_ledger_html
+
+        written["html"] = write_ledger_html(book, out / f"{name}.html", episodes, index, rows)
+    return written
