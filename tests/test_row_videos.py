@@ -129,7 +129,8 @@ def test_the_results_page_gives_verdicts_only_with_seeds_on_both_sides(tmp_path)
     assert md == tmp_path / "sweep-matrix.md" and written["html"] == tmp_path / "sweep-matrix.html"
     text = md.read_text()
     assert "| whole_body > top_down | nominal | +40.0 [+29.6, +50.4] | 3 vs 3 | 10 | holds |" in text
-    assert "| whole_body > neck | nominal |" in text and "not judged: one training run a side" in text
+    assert "| whole_body > neck | nominal |" in text
+    assert "not judged: a side with one training run has no seed spread" in text
     assert "Rebuild it with `panoptes report --ledger" in text and "`aaaaaaaa` (7 cells)" in text
     html = written["html"].read_text()
     assert "whole_body &gt; top_down" in html and 'src="sweep-matrix.png"' in html

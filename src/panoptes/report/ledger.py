@@ -363,7 +363,7 @@ def comparisons(episodes) -> list[dict[str, Any]]:
             if d is None:
                 continue
             if min(len(mine), len(base)) < 2 or d.method in (Method.EPISODES, Method.NONE):
-                verdict = "not judged: one training run a side, its seed spread unmeasured"
+                verdict = "not judged: a side with one training run has no seed spread"
             elif d.low > 0:
                 verdict = "holds"
             elif d.high < 0:
