@@ -424,7 +424,10 @@ def write_ledger_report(root: str | Path, out_dir: str | Path | None = None, *, 
     written: dict[str, Path] = {}
     dates = sorted(r["date"][:10] for r in records)
     rel = os.path.relpath(book.root, out)
-    cmd = f"panoptes report --ledger {book.root}" + ("" if out_dir is None else f" --out {out}")
+    here = os.path.relpath(book.root)  # as run from the checkout's root, however the path was given
+    cmd = f"panoptes report --ledger {book.root if here.startswith('..') else here}" + (
+        "" if out_dir is None else f" --out {out}"
+    )
     learned = [r for r in records if r["seed"] is not None]
     text = [
         f"# Ablation matrix: {', '.join(sorted({e.run.task for e in episodes}))}",
