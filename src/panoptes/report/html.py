@@ -174,7 +174,9 @@ def browser_check(page: str | Path, screenshot: str | Path, chromium: str = "chr
             "dom": dom}  # fmt: skip
 
 
-def write_ledger_html(book, out: str | Path, episodes: list[RunEpisodes], videos: dict, comparisons: list) -> Path:
+def write_ledger_html(
+    book, out: str | Path, episodes: list[RunEpisodes], charts: dict[str, Path], videos: dict, comparisons: list
+) -> Path:
     """The page ``panoptes report --ledger`` writes beside its Markdown: the table, the bar chart, the
     paper's comparisons and each row's best and worst episode. Unlike the MLflow page it links the
     ledger's videos (``<ledger>/videos/``) by relative path instead of inlining them, so the page
@@ -192,8 +194,7 @@ def write_ledger_html(book, out: str | Path, episodes: list[RunEpisodes], videos
         eps = [e for e in episodes if e.run.task == task]
         body.append(f"<h2>{html.escape(task)}</h2>")
         body.append(_table(task, eps, None))
-        png = out.with_suffix(".png") if out.with_suffix(".png").exists() else out.with_name(f"{out.stem}-{task}.png")
-        body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{html.escape(png.name)}">')
+        body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{html.escape(charts[task].name)}">')
     if comparisons:
         rows = "".join(
             f"<tr><td>whole_body &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"

@@ -485,5 +485,6 @@ def write_ledger_report(root: str | Path, out_dir: str | Path | None = None, *, 
     if html:
         from panoptes.report.html import write_ledger_html
 
-        written["html"] = write_ledger_html(book, out / f"{name}.html", episodes, index, rows)
+        charts = {t: p for t, p in written.items() if t in tasks}
+        written["html"] = write_ledger_html(book, out / f"{name}.html", episodes, charts, index, rows)
     return written
