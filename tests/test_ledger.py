@@ -113,3 +113,26 @@ def test_stage_records_append_and_a_broken_line_is_refused_by_file_and_line(tmp_
         book.stages()
     with pytest.raises(ValueError, match="needs"):
         book.add_stage({"stage": "x"})
+
+
+def test_a_record_names_the_code_that_ran_not_the_commit_the_driver_made_since(tmp_path):
+    from panoptes.report.ledger import _CODE_STATE, code_state, commit_record, git_state
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    git("config", "user.email", "t@example.org")
+    git("config", "user.name", "t")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", "code.py")
+    git("commit", "-q", "-m", "code")
+    started = git_state(tmp_path)
+    _CODE_STATE.pop(str(tmp_path.resolve()), None)
+    assert code_state(tmp_path) == started
+    cell = tmp_path / "cells" / "a-seed0.json"
+    cell.parent.mkdir()
+    cell.write_text("{}\n")
+    assert commit_record(cell, "ledger: a/seed0") == "committed"
+    assert git_state(tmp_path)["commit"] != started["commit"]  # HEAD moved with the record
+    assert code_state(tmp_path) == started  # the code did not

@@ -410,7 +410,7 @@ def build_record(
         "training": training,
         "machine": ledger.machine(threads=result.get("threads", 0), feature_precision=PINNED_PRECISION,
                                   eval_precision=spec.eval_precision),
-        "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
+        "git": ledger.code_state(Path(__file__).parent), "command": ledger.command_line(),
         "demonstrations": demonstrations, "evaluations": evaluations, "date": ledger.now(),
     }  # fmt: skip
 
@@ -447,9 +447,10 @@ def _in_ledger(record: dict[str, Any], path: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     from panoptes.data.identity import dataset_identity
     from panoptes.lab.matrix import make_engine
-    from panoptes.report.ledger import PROTOCOL, Ledger, commit_record
+    from panoptes.report.ledger import PROTOCOL, Ledger, code_state, commit_record
 
     args = parse_args(argv)
+    code_state(Path(__file__).parent)  # the commit of the code now imported, before any record moves HEAD
     os.environ.setdefault("MUJOCO_GL", "egl")
     sim_task = args.sim_task or args.task
     data = Path(args.data) if args.data else Path("data") / f"ablations-{sim_task}"
@@ -597,7 +598,7 @@ def pilot(args: argparse.Namespace, sim_task: str, data: Path, book) -> int:
            "choice": choice, "minutes": (time.perf_counter() - t) / 60,
            "machine": ledger.machine(threads=torch.get_num_threads(), feature_precision=PINNED_PRECISION,
                                      eval_precision=PINNED_PRECISION),
-           "git": ledger.git_state(Path(__file__).parent), "command": ledger.command_line(),
+           "git": ledger.code_state(Path(__file__).parent), "command": ledger.command_line(),
            "demonstrations": _demonstrations(demos),
            "checkpoint_sha256": ledger.sha256_file(result.checkpoint), "date": ledger.now()}  # fmt: skip
     path = book.root / "pilot.json"

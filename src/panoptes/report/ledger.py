@@ -222,6 +222,21 @@ def git_state(where: Path) -> dict[str, Any]:
         return {"commit": "unknown", "dirty": None}
 
 
+_CODE_STATE: dict[str, dict[str, Any]] = {}
+
+
+def code_state(where: Path) -> dict[str, Any]:
+    """``git_state`` of the code this process runs: taken the first time it is asked for and kept.
+
+    The matrix driver asks as it starts. It commits each record as the cell lands, which moves HEAD;
+    HEAD at the time of a later record names the previous record's commit, not the code that was
+    imported. The first answer does."""
+    key = str(Path(where).resolve())
+    if key not in _CODE_STATE:
+        _CODE_STATE[key] = git_state(Path(where))
+    return dict(_CODE_STATE[key])
+
+
 def command_line() -> str:
     """The command as typed: ``python -m panoptes.lab.ablations ...`` (``-m`` puts the file in argv[0])."""
     if not sys.argv:
@@ -321,7 +336,7 @@ def stage_record(stage: str, minutes: float, **what: Any) -> dict[str, Any]:
 
     return {"schema": STAGE_SCHEMA, "stage": stage, "minutes": round(float(minutes), 2), **what,
             "machine": machine(threads=torch.get_num_threads(), feature_precision="fp32", eval_precision="fp32"),
-            "git": git_state(Path(__file__).parent), "command": command_line(), "date": now()}  # fmt: skip
+            "git": code_state(Path(__file__).parent), "command": command_line(), "date": now()}  # fmt: skip
 
 
 def stages_table(stages: list[dict[str, Any]]) -> str:
