@@ -136,3 +136,22 @@ def test_a_record_names_the_code_that_ran_not_the_commit_the_driver_made_since(t
     assert commit_record(cell, "ledger: a/seed0") == "committed"
     assert git_state(tmp_path)["commit"] != started["commit"]  # HEAD moved with the record
     assert code_state(tmp_path) == started  # the code did not
+
+
+def test_the_cost_section_sums_the_records_own_minutes(tmp_path):
+    from panoptes.report.ledger import cost_table
+
+    records = []
+    for seed in range(2):
+        r = record("whole_body", seed, [1.0] * 10)  # 12.5 min of training
+        r["evaluations"]["nominal"]["minutes"] = 5.0  # 10 episodes: 30 s each
+        records.append(r)
+    ref = record("expert", None, [0.8] * 10)
+    ref["evaluations"]["nominal"]["minutes"] = 2.0
+    records.append(ref)
+    table = cost_table(records, [{"minutes": 4.0}])
+    assert "| whole_body | Test CPU | 2 | 25.0 | 10.0 | 30.0 | 35.0 |" in table
+    assert "| expert | Test CPU | 1 | 0.0 | 2.0 | 12.0 | 2.0 |" in table
+    assert "Cells: 37 min (0.6 h) over 3 records" in table
+    assert "seed 0: 18 min, seed 1: 18 min; the reference rows: 2 min" in table
+    assert "4 min over 1 record (" in table

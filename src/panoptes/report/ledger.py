@@ -330,6 +330,43 @@ def provenance_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _minutes(record: dict[str, Any]) -> float:
+    """A cell's training and evaluation minutes together (a reference row trains for none)."""
+    trained = (record["training"] or {}).get("minutes") or 0.0
+    return trained + sum(e.get("minutes") or 0.0 for e in record["evaluations"].values())
+
+
+def cost_table(records: list[dict[str, Any]], stages: list[dict[str, Any]]) -> str:
+    """What the matrix cost, from the records' own minutes: per row and CPU, training and evaluation
+    summed over its cells, the seconds per evaluation episode, and the totals with the one-off stages."""
+    rows: dict[tuple[str, str], dict[str, float]] = {}
+    for r in records:
+        c = rows.setdefault((r["variant"], r["machine"]["cpu"]), {"cells": 0, "train": 0.0, "eval": 0.0, "episodes": 0})
+        c["cells"] += 1
+        c["train"] += (r["training"] or {}).get("minutes") or 0.0
+        for ev in r["evaluations"].values():
+            c["eval"] += ev.get("minutes") or 0.0
+            c["episodes"] += len(ev["episodes"])
+    lines = ["| row | CPU | cells | training (min) | evaluation (min) | s per episode | total (min) |",
+             "|---|" + "---|" * 6]  # fmt: skip
+    for (variant, cpu), c in sorted(rows.items()):
+        per = 60 * c["eval"] / c["episodes"] if c["episodes"] else 0.0
+        lines.append(f"| {variant} | {cpu} | {c['cells']} | {c['train']:.1f} | {c['eval']:.1f} | {per:.1f} | "
+                     f"{c['train'] + c['eval']:.1f} |")  # fmt: skip
+    cells = sum(c["train"] + c["eval"] for c in rows.values())
+    staged = sum(r["minutes"] for r in stages)
+    passes: dict[Any, float] = {}
+    for r in records:
+        passes[r["seed"]] = passes.get(r["seed"], 0.0) + _minutes(r)
+    by_seed = ", ".join(f"seed {k}: {v:.0f} min" for k, v in sorted((k, v) for k, v in passes.items() if k is not None))
+    lines += ["", f"Cells: {cells:.0f} min ({cells / 60:.1f} h) over {len(records)} records"
+              + (f"; one pass of every trained row, by training seed: {by_seed}" if by_seed else "")
+              + (f"; the reference rows: {passes[None]:.0f} min" if None in passes else "") + ". One-off stages in the "
+              f"ledger: {staged:.0f} min over {len(stages)} record{'' if len(stages) == 1 else 's'} (a stage made before stage records existed "
+              f"is not among them). Minutes are wall time on the machine that ran the cell, busy or not."]  # fmt: skip
+    return "\n".join(lines)
+
+
 def stage_record(stage: str, minutes: float, **what: Any) -> dict[str, Any]:
     """A one-off stage's record for ``Ledger.add_stage``: ``what`` says what it made (counts, sizes)."""
     import torch
@@ -490,7 +527,9 @@ def write_ledger_report(root: str | Path, out_dir: str | Path | None = None, *, 
                             f"{e['score']:.3f} | {shown} |")  # fmt: skip
         text.append("")
     text += ["## Provenance of every cell", "", provenance_table(records), ""]
-    if stages := book.stages():
+    stages = book.stages()
+    text += ["## What the cells cost", "", cost_table(records, stages), ""]
+    if stages:
         text += ["## One-off stages, per machine", "",
                  "What each machine paid before its cells (collection, feature caches): a fresh machine pays them "
                  "again, a machine that kept its data folder does not.", "", stages_table(stages), ""]  # fmt: skip
