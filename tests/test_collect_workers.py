@@ -15,11 +15,15 @@ from pathlib import Path
 import pytest
 
 SLOW_EPISODES = ["--task", "sweep-easy", "--size", "16", "--set", "episode_seconds=2", "--no-progress"]
+# Enough episodes that some are still to be sent when the first is committed: with 4, a parent slowed
+# by a busy machine could commit the first after both workers had taken the last, and the worker the
+# test stops was then idle, so the command finished every episode and exited 0.
+EPISODES = 8
 
 
 def start(out: Path, *extra: str) -> subprocess.Popen:
     argv = [sys.executable, "-m", "panoptes.cli.main", "sim", "collect", "--out", str(out), "--workers", "2",
-            "--episodes", "4", *SLOW_EPISODES, *extra]  # fmt: skip
+            "--episodes", str(EPISODES), *SLOW_EPISODES, *extra]  # fmt: skip
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -77,7 +81,7 @@ def test_a_worker_stopped_mid_episode_is_named_after_the_deadline(tmp_path, stop
     workers = pool_workers(proc)
     wait_until(lambda: committed(out) >= 1, proc, what="a first episode")
     victim = workers[0]
-    os.kill(victim, signal.SIGSTOP)  # both workers are busy: 3 episodes are left for 2 workers
+    os.kill(victim, signal.SIGSTOP)  # both workers are busy: 7 episodes are left for 2 workers
     stopped.append(victim)
     t0 = time.monotonic()
     stdout, stderr = proc.communicate(timeout=120)
@@ -87,7 +91,7 @@ def test_a_worker_stopped_mid_episode_is_named_after_the_deadline(tmp_path, stop
     assert proc.returncode == 2 and "Traceback" not in stderr, stderr
     assert lines[-2].startswith("error: ") and f"worker pid {victim} is stopped" in lines[-2], stderr
     assert f"the {kept} episode(s) committed before are kept in {out}" in lines[-1], stderr
-    assert 1 <= kept < 4 and len(list(out.glob("*.tar"))) == kept
+    assert 1 <= kept < EPISODES and len(list(out.glob("*.tar"))) == kept
     assert not [p for p in children(os.getpid()) if p == victim] or not Path(f"/proc/{victim}").exists()
 
 
