@@ -196,15 +196,17 @@ def write_ledger_html(
         body.append(_table(task, eps, None))
         body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{html.escape(charts[task].name)}">')
     if comparisons:
+        from panoptes.report.ledger import PAPER_CLAIM
+
         rows = "".join(
-            f"<tr><td>whole_body &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"
+            f"<tr><td>{PAPER_CLAIM} &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"
             f"<td>{100 * c['difference'].mean:+.1f} <span class=ci>[{100 * c['difference'].low:+.1f}, "
             f"{100 * c['difference'].high:+.1f}]</span></td><td>{c['runs'][0]} vs {c['runs'][1]}</td>"
             f"<td>{html.escape(c['verdict'])}</td></tr>"
             for c in comparisons
         )
         body.append("<h2>The paper's comparisons</h2><table class=comparisons><tr><th>comparison</th><th>scenario</th>"
-                    f"<th>whole_body − variant (pp)</th><th>runs</th><th>verdict</th></tr>{rows}</table>")  # fmt: skip
+                    f"<th>{PAPER_CLAIM} − variant (pp)</th><th>runs</th><th>verdict</th></tr>{rows}</table>")  # fmt: skip
     body.append("<h2>Best and worst episode of each row</h2>")
     if not videos:
         body.append("<p class=novideo>No row videos in the ledger yet.</p>")

@@ -340,6 +340,7 @@ def cost_table(records: list[dict[str, Any]], stages: list[dict[str, Any]]) -> s
     """What the matrix cost, from the records' own minutes: per row and CPU, training and evaluation
     summed over its cells, the seconds per evaluation episode, and the totals with the one-off stages."""
     rows: dict[tuple[str, str], dict[str, float]] = {}
+    passes: dict[Any, float] = {}  # training seed (None: the reference rows) -> minutes
     for r in records:
         c = rows.setdefault((r["variant"], r["machine"]["cpu"]), {"cells": 0, "train": 0.0, "eval": 0.0, "episodes": 0})
         c["cells"] += 1
@@ -347,17 +348,15 @@ def cost_table(records: list[dict[str, Any]], stages: list[dict[str, Any]]) -> s
         for ev in r["evaluations"].values():
             c["eval"] += ev.get("minutes") or 0.0
             c["episodes"] += len(ev["episodes"])
+        passes[r["seed"]] = passes.get(r["seed"], 0.0) + _minutes(r)
     lines = ["| row | CPU | cells | training (min) | evaluation (min) | s per episode | total (min) |",
              "|---|" + "---|" * 6]  # fmt: skip
     for (variant, cpu), c in sorted(rows.items()):
         per = 60 * c["eval"] / c["episodes"] if c["episodes"] else 0.0
         lines.append(f"| {variant} | {cpu} | {c['cells']} | {c['train']:.1f} | {c['eval']:.1f} | {per:.1f} | "
                      f"{c['train'] + c['eval']:.1f} |")  # fmt: skip
-    cells = sum(c["train"] + c["eval"] for c in rows.values())
+    cells = sum(passes.values())
     staged = sum(r["minutes"] for r in stages)
-    passes: dict[Any, float] = {}
-    for r in records:
-        passes[r["seed"]] = passes.get(r["seed"], 0.0) + _minutes(r)
     by_seed = ", ".join(f"seed {k}: {v:.0f} min" for k, v in sorted((k, v) for k, v in passes.items() if k is not None))
     lines += ["", f"Cells: {cells:.0f} min ({cells / 60:.1f} h) over {len(records)} records"
               + (f"; one pass of every trained row, by training seed: {by_seed}" if by_seed else "")
