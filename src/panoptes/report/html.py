@@ -175,10 +175,16 @@ def browser_check(page: str | Path, screenshot: str | Path, chromium: str = "chr
 
 
 def write_ledger_html(
-    book, out: str | Path, episodes: list[RunEpisodes], charts: dict[str, Path], videos: dict, comparisons: list
+    book,
+    out: str | Path,
+    episodes: list[RunEpisodes],
+    charts: dict[str, Path],
+    videos: dict,
+    comparisons: list,
+    claim: str,
 ) -> Path:
     """The page ``panoptes report --ledger`` writes beside its Markdown: the table, the bar chart, the
-    paper's comparisons and each row's best and worst episode. Unlike the MLflow page it links the
+    paper's comparisons (``claim`` above each other row) and each row's best and worst episode. Unlike the MLflow page it links the
     ledger's videos (``<ledger>/videos/``) by relative path instead of inlining them, so the page
     stays small enough to commit; it opens wherever the ledger folder sits beside it. It holds no
     date or path of the machine that built it: the same ledger gives the same page."""
@@ -196,17 +202,15 @@ def write_ledger_html(
         body.append(_table(task, eps, None))
         body.append(f'<img class=chart alt="{html.escape(task)} bar chart" src="{html.escape(charts[task].name)}">')
     if comparisons:
-        from panoptes.report.ledger import PAPER_CLAIM
-
         rows = "".join(
-            f"<tr><td>{PAPER_CLAIM} &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"
+            f"<tr><td>{claim} &gt; {html.escape(c['variant'])}</td><td>{html.escape(c['scenario'])}</td>"
             f"<td>{100 * c['difference'].mean:+.1f} <span class=ci>[{100 * c['difference'].low:+.1f}, "
             f"{100 * c['difference'].high:+.1f}]</span></td><td>{c['runs'][0]} vs {c['runs'][1]}</td>"
             f"<td>{html.escape(c['verdict'])}</td></tr>"
             for c in comparisons
         )
         body.append("<h2>The paper's comparisons</h2><table class=comparisons><tr><th>comparison</th><th>scenario</th>"
-                    f"<th>{PAPER_CLAIM} − variant (pp)</th><th>runs</th><th>verdict</th></tr>{rows}</table>")  # fmt: skip
+                    f"<th>{claim} − variant (pp)</th><th>runs</th><th>verdict</th></tr>{rows}</table>")  # fmt: skip
     body.append("<h2>Best and worst episode of each row</h2>")
     if not videos:
         body.append("<p class=novideo>No row videos in the ledger yet.</p>")

@@ -539,5 +539,5 @@ def write_ledger_report(root: str | Path, out_dir: str | Path | None = None, *, 
         from panoptes.report.html import write_ledger_html
 
         charts = {t: p for t, p in written.items() if t in tasks}
-        written["html"] = write_ledger_html(book, out / f"{name}.html", episodes, charts, index, rows)
+        written["html"] = write_ledger_html(book, out / f"{name}.html", episodes, charts, index, rows, PAPER_CLAIM)
     return written
